@@ -22,8 +22,8 @@ import uuid
 from pathlib import Path
 
 import numpy as np
-from teleop.common.config import load_scenario
 from teleop.common.errors import TeleopError
+from teleop.common.runtime.scenario import load_scenario
 
 __all__ = ["add_arguments", "free_port", "run", "run_pair"]
 
@@ -114,7 +114,7 @@ def run_pair(scenario_path: str | None, overrides: list[str], out: Path, *, time
 
 def _arm_statuses(out: Path) -> dict[str, dict[str, int]]:
     """Counts of the MPSMC tick statuses in arm logs (``/arm`` ``status``), per role."""
-    from teleop.common.mcaplog import read_arrays
+    from teleop.common.runtime.mcaplog import read_arrays
 
     counts: dict[str, dict[str, int]] = {}
     for role in ("master", "slave"):
@@ -137,7 +137,9 @@ def run(args: argparse.Namespace) -> int:
     overrides += loopback_overrides(free_port(), f"teleop/demo-{uuid.uuid4().hex[:8]}")
     try:
         scenario = load_scenario(args.scenario, overrides)
-        from teleop.common.node import StationNode
+        import teleop.master  # noqa: F401  (registers the station factories)
+        import teleop.slave  # noqa: F401
+        from teleop.common.runtime.node import StationNode
 
         for role in ("master", "slave"):  # every configuration error, before any process
             StationNode(role, scenario, send=lambda b: None, schedule="stamp").close()

@@ -45,9 +45,8 @@ import numpy as np
 from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
-
 from teleop.common.errors import TeleopError
-from teleop.common.mcaplog import read_arrays, read_metadata
+from teleop.common.runtime.mcaplog import read_arrays, read_metadata
 
 __all__ = [
     "PlotError",
@@ -85,7 +84,7 @@ class StationLog:
         path: the MCAP file.
         role: ``"master"`` or ``"slave"``.
         metadata: metadata records, name -> {key: value}.
-        topics: topic -> columns (see :func:`teleop.common.mcaplog.read_topic_arrays`).
+        topics: topic -> columns (see :func:`teleop.common.runtime.mcaplog.read_topic_arrays`).
     """
 
     path: Path

@@ -3,7 +3,7 @@
 Both nodes live in one process and exchange encoded packets through a
 :class:`~teleop.channel.transport.LoopbackPair`; they step in simulated-time order
 (the one behind goes first, the master on ties), with the same
-:class:`~teleop.common.drivers.LockstepInbox` admissions as the Zenoh lockstep loop,
+:class:`~teleop.common.runtime.drivers.LockstepInbox` admissions as the Zenoh lockstep loop,
 so a scenario gives identical results over both transports.
 """
 
@@ -14,12 +14,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import teleop.master  # noqa: F401  (registers the master station factory)
+import teleop.slave  # noqa: F401  (registers the slave station factory)
 from teleop.channel.transport import LoopbackPair
-from teleop.common.config import Scenario
-from teleop.common.drivers import LockstepInbox, n_steps
-from teleop.common.mcaplog import McapLog
-from teleop.common.node import StationNode
-from teleop.common.versions import log_metadata
+from teleop.common.runtime.drivers import LockstepInbox, n_steps
+from teleop.common.runtime.mcaplog import McapLog
+from teleop.common.runtime.node import StationNode
+from teleop.common.runtime.versions import log_metadata
+from teleop.common.scenario.config import Scenario
 
 __all__ = ["InprocRun", "run_inprocess"]
 

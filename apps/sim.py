@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 from teleop.common.errors import ConfigError
-from teleop.common.mpsmc_sim import (
+from teleop.common.sim.mpsmc_sim import (
     JOINT3_TARGET,
     ORIENTATION_TARGET,
     SCENARIOS,
@@ -100,7 +100,7 @@ def write_outputs(sc: Scenario, results: dict[str, RunResult], out: Path, *, mca
 
 
 def _mcap(sc: Scenario, results: dict[str, RunResult], path: Path) -> None:
-    from teleop.common.mcaplog import McapLog
+    from teleop.common.runtime.mcaplog import McapLog
 
     meta = {"scenario": {"name": sc.name, "description": sc.description}}
     for name, r in results.items():

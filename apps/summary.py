@@ -7,10 +7,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from teleop.common.config import Scenario
-from teleop.common.mcaplog import read_arrays
-from teleop.common.metrics import run_metrics
+from teleop.common.analysis.metrics import run_metrics
+from teleop.common.runtime.mcaplog import read_arrays
+from teleop.common.scenario.config import Scenario
 
 __all__ = ["delay_stats", "summarize_run"]
 

@@ -35,8 +35,8 @@ import uuid
 from pathlib import Path
 
 import numpy as np
-from teleop.common.config import load_scenario
-from teleop.common.mcaplog import read_arrays
+from teleop.common.runtime.mcaplog import read_arrays
+from teleop.common.runtime.scenario import load_scenario
 from teleop.demo import free_port, loopback_overrides, run_pair
 
 SCENARIO = str(Path(__file__).resolve().parent.parent / "deploy" / "scenarios" / "sec4_7_arm.toml")
@@ -50,9 +50,11 @@ def _pct(a: np.ndarray) -> str:
 
 def bench_inprocess(rate: int, ticks: int) -> dict[str, float]:
     """Times ``ticks`` steps of each station node in lockstep, in this process."""
+    import teleop.master  # noqa: F401  (registers the station factories)
+    import teleop.slave  # noqa: F401
     from teleop.channel.transport import LoopbackPair
-    from teleop.common.drivers import LockstepInbox
-    from teleop.common.node import StationNode
+    from teleop.common.runtime.drivers import LockstepInbox
+    from teleop.common.runtime.node import StationNode
 
     sc = load_scenario(SCENARIO, RATES[rate] + [f"scenario.duration={ticks / rate + 0.1}"])
     pair = LoopbackPair()

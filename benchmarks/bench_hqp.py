@@ -1,4 +1,4 @@
-"""Latency of :func:`teleop.common.hqp.solve_hierarchy` on an MPSMC-sized problem.
+"""Latency of :func:`teleop.common.control.hqp.solve_hierarchy` on an MPSMC-sized problem.
 
 Problem (Franka Panda, x = q̈, n = 7), as the controller builds it at 1 kHz:
     level 0: impedance-like task ``J q̈ = ẍ_d − J̇ q̇`` (6 rows), hard torque bounds
@@ -27,9 +27,9 @@ import time
 import numpy as np
 import piqp
 import qpsolvers
-from teleop.common.hqp import Inequality, LeastSquares, Level, solve_hierarchy
-from teleop.common.qp_backends import PIQP_SETTINGS
-from teleop.common.robot_model import RobotModel
+from teleop.common.control.hqp import Inequality, LeastSquares, Level, solve_hierarchy
+from teleop.common.control.qp_backends import PIQP_SETTINGS
+from teleop.common.control.robot_model import RobotModel
 
 
 def _problems(robot: RobotModel, ticks: int, seed: int = 0) -> list[tuple[list[Level], tuple]]:
@@ -98,7 +98,7 @@ def main() -> None:
     for levels, _ in probs[:50]:  # warm-up
         solve_hierarchy(levels, robot.nv)
     # time spent inside PIQP by the hierarchy, measured by wrapping its backend
-    import teleop.common.qp_backends as qb
+    import teleop.common.control.qp_backends as qb
 
     qb.available_solvers()
     inner = qb._REGISTRY["piqp"]

@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 
 from teleop.matrix import jobs_for, run_matrix
-from teleop.matrix_spec import load_matrix
+from teleop.matrix.spec import load_matrix
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -3,7 +3,7 @@
 What is timed (one control tick, ``MPSMC.step``): kinematics and dynamics of the
 estimated model (pinocchio ``computeAllTerms`` + frame terms), the task terms, the
 sliding variable and super-twisting law, the limits, the hierarchical QP
-(``teleop.common.hqp.solve_hierarchy`` on PIQP) and the inverse dynamics (3.2).
+(``teleop.common.control.hqp.solve_hierarchy`` on PIQP) and the inverse dynamics (3.2).
 
 The floor, measured in the same run on the same ticks:
     * ``pinocchio``: ``RobotModel.compute(q, v)`` alone (what any controller must pay
@@ -25,7 +25,7 @@ ones):
 
 The garbage collector is frozen and disabled while timing (a real-time loop would do
 the same); ``--gc`` keeps it on. Ticks run back to back by default; ``--pace HZ``
-paces them like :func:`teleop.common.drivers.realtime_loop` (sleep, then a 200 us
+paces them like :func:`teleop.common.runtime.drivers.realtime_loop` (sleep, then a 200 us
 busy tail before each tick): on a virtual machine the idle gaps leave the caches
 cold and the same step then takes longer, which is what a station loop sees.
 
@@ -46,7 +46,7 @@ from dataclasses import replace
 
 import numpy as np
 from teleop.common import qp_backends
-from teleop.common.mpsmc import (
+from teleop.common.control.mpsmc import (
     MPSMC,
     Impedance,
     JointPositionLimit,
@@ -57,10 +57,11 @@ from teleop.common.mpsmc import (
     StribeckFriction,
     TorqueLimit,
 )
-from teleop.common.mpsmc_sim import TARGET, build_controller, get_scenario
-from teleop.common.plants.arm import arm_plant
-from teleop.common.plants.contact import SiteForce
-from teleop.common.plants.planar4 import (
+from teleop.common.control.robot_model import RobotModel
+from teleop.common.sim.mpsmc_sim import TARGET, build_controller, get_scenario
+from teleop.common.sim.plants.arm import arm_plant
+from teleop.common.sim.plants.contact import SiteForce
+from teleop.common.sim.plants.planar4 import (
     EE_FRAME,
     JOINT3_FRAME,
     Q0,
@@ -68,7 +69,6 @@ from teleop.common.plants.planar4 import (
     planar4_model,
     planar4_plant,
 )
-from teleop.common.robot_model import RobotModel
 
 
 class _Recorder:

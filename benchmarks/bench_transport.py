@@ -33,12 +33,11 @@ import uuid
 from pathlib import Path
 
 import numpy as np
-
 from teleop.channel.transport import ZenohTransport
-from teleop.common.config import load_scenario
-from teleop.common.mcaplog import read_topic_arrays
-from teleop.common.messages import MessageCodec
-from teleop.common.ports import MASTER_STATE, SLAVE_STATE, keys
+from teleop.common.runtime.mcaplog import read_topic_arrays
+from teleop.common.runtime.scenario import load_scenario
+from teleop.common.wire.messages import MessageCodec
+from teleop.common.wire.ports import MASTER_STATE, SLAVE_STATE, keys
 from teleop.demo import free_port, loopback_overrides, run_pair
 from teleop.runner import run_inprocess
 

@@ -726,3 +726,15 @@ def make_delay_model(
     return _build(
         DELAY_MODELS, params, key=key, what="delay", context={"seed": seed, "base_dir": base_dir}
     )
+
+
+def max_delay(scenario: Any, direction: str) -> float:
+    """Upper bound of a scenario's delay model in one direction [s] (stability checks).
+
+    Args:
+        scenario: a :class:`teleop.common.scenario.config.Scenario`.
+        direction: ``"master_to_slave"`` or ``"slave_to_master"``.
+    """
+    d = getattr(scenario.channel, direction)
+    return make_delay_model(d.delay, seed=0, key=f"channel.{direction}.delay",
+                            base_dir=Path(scenario.base_dir)).bounds[1]

@@ -3,7 +3,7 @@
 Each station owns one :class:`Link` for the direction towards it. A raw packet from
 the transport goes through, in order:
 
-1. **validation** (:class:`~teleop.common.messages.MessageCodec`, then the scheme's
+1. **validation** (:class:`~teleop.common.wire.messages.MessageCodec`, then the scheme's
    own check): a malformed message is *rejected*, counted by reason, logged, never
    applied;
 2. **duplicate check**: a sequence number already seen is a *duplicate*;
@@ -40,7 +40,7 @@ from typing import Any, Literal
 from teleop.channel.delay import DelayModel
 from teleop.channel.loss import LossModel
 from teleop.common.errors import MessageError
-from teleop.common.messages import Message, MessageCodec
+from teleop.common.wire.messages import Message, MessageCodec
 
 __all__ = ["Link", "LinkStats"]
 

@@ -40,8 +40,14 @@ from collections.abc import Mapping
 from typing import Any, ClassVar
 
 import numpy as np
-
-from teleop.channel.delay import _BLOCK, _KEEP_BLOCKS, _BlockCache, _build, _check_seed, _number
+from teleop.channel.delay import (
+    _BLOCK,
+    _KEEP_BLOCKS,
+    _BlockCache,
+    _build,
+    _check_seed,
+    _number,
+)
 
 __all__ = [
     "LOSS_MODELS",

@@ -20,10 +20,10 @@ from collections import deque
 from pathlib import Path
 from typing import Any
 
-from teleop.common.config import TransportConfig
 from teleop.common.errors import ConfigError, TeleopError
-from teleop.common.messages import decode_control, encode_control
-from teleop.common.ports import CTL_BYE, CTL_HELLO, Keys, peer_of
+from teleop.common.scenario.config import TransportConfig
+from teleop.common.wire.messages import decode_control, encode_control
+from teleop.common.wire.ports import CTL_BYE, CTL_HELLO, Keys, peer_of
 
 __all__ = ["HandshakeError", "LoopbackPair", "Transport", "ZenohTransport", "zenoh_config"]
 

@@ -8,7 +8,7 @@ through its grip, a spring-damper to the scripted reference::
 applied at the TCP at every physics step as an external force on the plant, and read
 back at each control tick as a wrist force measurement (the applied force, plus the
 configured noise, or a momentum observer's estimate). The MPSMC
-(:class:`~teleop.common.arm_station.ArmCore`) enforces the master impedance (4.5)-(4.7)
+(:class:`~teleop.common.stations.arm.ArmCore`) enforces the master impedance (4.5)-(4.7)
 on the TCP position in the task frame (x_m = p - p(0))::
 
     M_m x_m'' + D_m x_m' + K_m x_m = F_h - k_f F_e^d
@@ -20,7 +20,7 @@ sensor would measure it): ``master.operator.mass`` must be 0.
 
 Ports: the node publishes ``master/state`` (x_m, x_m', F_h, F_e^d) from :meth:`view`.
 Logged: ``/master/state`` (:meth:`record`), ``/arm`` (joint and Cartesian state,
-torques, sliding variable, QP statuses: :data:`~teleop.common.arm_station.ARM_FIELDS`)
+torques, sliding variable, QP statuses: :data:`~teleop.common.stations.arm.ARM_FIELDS`)
 and, in real time, ``/loop/arm`` (control and plant time per step).
 """
 
@@ -31,9 +31,9 @@ from typing import Any
 
 import numpy as np
 from teleop.channel.schemes.base import MasterView
-from teleop.common.config import Scenario
 from teleop.common.errors import ConfigError
-from teleop.common.station import MasterStation
+from teleop.common.scenario.config import Scenario
+from teleop.common.stations.base import MasterStation
 from teleop.master.operator import make_reference
 
 __all__ = ["ArmMaster"]
@@ -44,7 +44,7 @@ class ArmMaster(MasterStation):
 
     Args:
         scenario: validated scenario; ``scenario.dof`` must be 3, ``[master.options]``
-            holds the arm options (:class:`~teleop.common.arm_station.ArmOptions`).
+            holds the arm options (:class:`~teleop.common.stations.arm.ArmOptions`).
 
     Raises:
         ConfigError: naming the key (``scenario.dof``, ``master.substep``,
@@ -52,10 +52,10 @@ class ArmMaster(MasterStation):
     """
 
     def __init__(self, scenario: Scenario) -> None:
-        from teleop.common.arm_view import prepare_offscreen_gl
+        from teleop.common.stations.arm_view import prepare_offscreen_gl
 
         prepare_offscreen_gl(bool(scenario.master.options.get("render_dir")))
-        from teleop.common.arm_station import (
+        from teleop.common.stations.arm import (
             ARM_FIELDS,
             ARM_TIMING_FIELDS,
             ArmCore,

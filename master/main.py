@@ -1,6 +1,6 @@
 """``teleop master``: the master station process.
 
-Ports (key expressions of :mod:`teleop.common.ports`, under ``transport.key_prefix``):
+Ports (key expressions of :mod:`teleop.common.wire.ports`, under ``transport.key_prefix``):
 publishes ``master/state`` (x_m, x_m', F_h, F_e^d applied, plus the scheme's fields)
 and ``master/ctl``; subscribes to ``slave/state`` and ``slave/ctl``.
 """
@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import argparse
 
-from teleop.common.process import add_station_arguments, run_station_cli
+from teleop.common.runtime.process import add_station_arguments, run_station_cli
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
-from teleop.common.config import EnvironmentConfig, OperatorConfig
+from teleop.common.scenario.config import EnvironmentConfig, OperatorConfig
 
 __all__ = ["Reference", "make_reference"]
 

@@ -16,11 +16,11 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-
 from teleop.channel.schemes.base import MasterView
-from teleop.common.config import Scenario
 from teleop.common.errors import ConfigError
-from teleop.common.station import MasterStation
+from teleop.common.runtime.registry import register_station_factory
+from teleop.common.scenario.config import Scenario
+from teleop.common.stations.base import MasterStation
 from teleop.master.arm import ArmMaster
 from teleop.master.operator import make_reference
 
@@ -96,3 +96,6 @@ def make_master_station(scenario: Scenario) -> MasterStation:
     if kind not in MASTER_STATIONS:
         raise ConfigError("master.kind", f"unknown station kind {kind!r}; known: {', '.join(sorted(MASTER_STATIONS))}")
     return MASTER_STATIONS[kind](scenario)
+
+
+register_station_factory("master", make_master_station)

@@ -1,6 +1,6 @@
 """Slave station ``arm``: a 7-DoF arm pressing a slab, MPSMC-driven (Secs. 4.3.2, 4.7).
 
-The MPSMC (:class:`~teleop.common.arm_station.ArmCore`) enforces the slave impedance
+The MPSMC (:class:`~teleop.common.stations.arm.ArmCore`) enforces the slave impedance
 (4.10)-(4.11) on ``x~ = x_s - k_p x_m^d`` (task frame x_s = p - p(0))::
 
     M_s x~'' + D_s x~' + K_s x~ = -F_e
@@ -34,8 +34,8 @@ from typing import Any
 
 import numpy as np
 from teleop.channel.schemes.base import SlaveReference, SlaveView
-from teleop.common.config import Scenario
-from teleop.common.station import SlaveStation
+from teleop.common.scenario.config import Scenario
+from teleop.common.stations.base import SlaveStation
 from teleop.slave.environment import Wall
 
 __all__ = ["ArmSlave"]
@@ -46,7 +46,7 @@ class ArmSlave(SlaveStation):
 
     Args:
         scenario: validated scenario; ``scenario.dof`` must be 3, ``[slave.options]``
-            holds the arm options (:class:`~teleop.common.arm_station.ArmOptions`).
+            holds the arm options (:class:`~teleop.common.stations.arm.ArmOptions`).
 
     Raises:
         ConfigError: naming the key (``scenario.dof``, ``slave.substep``,
@@ -54,10 +54,10 @@ class ArmSlave(SlaveStation):
     """
 
     def __init__(self, scenario: Scenario) -> None:
-        from teleop.common.arm_view import prepare_offscreen_gl
+        from teleop.common.stations.arm_view import prepare_offscreen_gl
 
         prepare_offscreen_gl(bool(scenario.slave.options.get("render_dir")))
-        from teleop.common.arm_station import (
+        from teleop.common.stations.arm import (
             ARM_FIELDS,
             ARM_TIMING_FIELDS,
             ArmCore,

@@ -15,7 +15,7 @@ instability of Sec. 4.6 never shows.
 
 from __future__ import annotations
 
-from teleop.common.config import EnvironmentConfig
+from teleop.common.scenario.config import EnvironmentConfig
 
 __all__ = ["Wall"]
 

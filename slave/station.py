@@ -17,11 +17,11 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-
 from teleop.channel.schemes.base import SlaveReference, SlaveView
-from teleop.common.config import Scenario
 from teleop.common.errors import ConfigError
-from teleop.common.station import SlaveStation
+from teleop.common.runtime.registry import register_station_factory
+from teleop.common.scenario.config import Scenario
+from teleop.common.stations.base import SlaveStation
 from teleop.slave.arm import ArmSlave
 from teleop.slave.environment import Wall
 
@@ -97,3 +97,6 @@ def make_slave_station(scenario: Scenario) -> SlaveStation:
     if kind not in SLAVE_STATIONS:
         raise ConfigError("slave.kind", f"unknown station kind {kind!r}; known: {', '.join(sorted(SLAVE_STATIONS))}")
     return SLAVE_STATIONS[kind](scenario)
+
+
+register_station_factory("slave", make_slave_station)

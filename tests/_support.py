@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from teleop.common.config import Scenario, load_scenario
+from teleop.common.runtime.scenario import load_scenario
+from teleop.common.scenario.config import Scenario
 
 #: A short press scenario (approach 1 s, hold 2.5 s): contact settles by 2.5 s.
 SHORT_PRESS = ["scenario.duration=5.0", "master.operator.start_delay=0.2",

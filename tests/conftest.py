@@ -6,7 +6,6 @@ import uuid
 from pathlib import Path
 
 import pytest
-
 from teleop.demo import free_port, loopback_overrides, run_pair
 
 

@@ -18,11 +18,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from teleop.common.config import load_scenario
+from teleop.common.analysis.impedance_id import identify_impedance
+from teleop.common.analysis.metrics import run_metrics
 from teleop.common.errors import ConfigError
-from teleop.common.impedance_id import identify_impedance
-from teleop.common.mcaplog import read_arrays, read_messages
-from teleop.common.metrics import run_metrics
+from teleop.common.runtime.mcaplog import read_arrays, read_messages
+from teleop.common.runtime.scenario import load_scenario
 from teleop.master.station import MASTER_STATIONS, make_master_station
 from teleop.plot import build_figure, load_log
 from teleop.runner import run_inprocess
@@ -163,7 +163,7 @@ def test_momentum_observer_measures_the_contact_force_with_an_exact_model() -> N
     hold = (s["t"] > 4.0) & (s["t"] < 5.8)
     # measured: 1.17 N read for 1.19 N true in the hold, 0.01 N rms on the other axes
     # (with the 20 % model error it reads the sliding mode's compensation as force, see
-    # teleop.common.arm_station.MomentumObserver)
+    # teleop.common.stations.arm.MomentumObserver)
     assert true[hold].mean() > 1.0
     assert s["F_e"][hold, 0].mean() == pytest.approx(true[hold].mean(), rel=0.05)
     assert np.sqrt(np.mean(s["F_e"][:, 1:] ** 2)) < 0.05
@@ -278,7 +278,7 @@ def test_two_processes_over_zenoh_in_lockstep_log_what_the_in_process_run_logs(s
 def test_offscreen_frames_or_a_plain_message(tmp_path: Path) -> None:
     code = f"""
 import os
-from teleop.common.config import load_scenario
+from teleop.common.runtime.scenario import load_scenario
 from teleop.slave.station import make_slave_station
 from teleop.channel.schemes.base import SlaveReference
 import numpy as np

@@ -5,9 +5,9 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-
-from teleop.common.config import load_scenario, parse_override, scenario_from_dict
 from teleop.common.errors import ConfigError
+from teleop.common.runtime.scenario import load_scenario, scenario_from_dict
+from teleop.common.scenario.config import parse_override
 
 
 def test_defaults_are_the_thesis_sec_4_6_scenario() -> None:

@@ -3,7 +3,7 @@
 Ke = 600 N/m (De = 50): with and without the force-feedback filter, stable.
 Ke = 6000 N/m (De = 50): unfiltered (`none`) turns unstable — force spikes and
 repeated loss of contact while the operator holds — and `llewellyn` stays stable.
-"Stable" is :func:`teleop.common.metrics.run_metrics`'s criterion: no contact loss in
+"Stable" is :func:`teleop.common.analysis.metrics.run_metrics`'s criterion: no contact loss in
 the hold window and a force envelope below 0.5 of the mean hold force.
 
 Measured (7 s runs, hold window 2.7-5.2 s, grip K_h = 300, D_h = 10): Ke = 6000
@@ -16,9 +16,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from _support import make_scenario
-
 from teleop.channel.schemes.llewellyn import ForceFilter
-from teleop.common.metrics import run_metrics
+from teleop.common.analysis.metrics import run_metrics
 from teleop.runner import run_inprocess
 
 #: operator grips (K_h [N/m], D_h [Ns/m], M_h [kg]): compliant to firm. A very firm,

@@ -1,4 +1,4 @@
-"""Tests of teleop.common.hqp: closed-form hierarchy (2.1), priorities with hard and
+"""Tests of teleop.common.control.hqp: closed-form hierarchy (2.1), priorities with hard and
 soft inequalities (2.2)-(2.3), KKT conditions of the returned multipliers,
 failure statuses and input validation."""
 
@@ -8,8 +8,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from teleop.common.errors import QPError
-from teleop.common.hqp import (
+from teleop.common.control.hqp import (
     Equality,
     HierarchyResult,
     Inequality,
@@ -18,6 +17,7 @@ from teleop.common.hqp import (
     available_solvers,
     solve_hierarchy,
 )
+from teleop.common.errors import QPError
 
 REG = 1e-8  # the default
 

@@ -1,4 +1,4 @@
-"""Tests of teleop.common.llewellyn: Llewellyn absolute stability, thesis Sec. 4.4."""
+"""Tests of teleop.common.analysis.llewellyn: Llewellyn absolute stability, thesis Sec. 4.4."""
 
 from __future__ import annotations
 
@@ -10,9 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.optimize import brentq
-
-from teleop.common.errors import AnalysisError
-from teleop.common.llewellyn import (
+from teleop.common.analysis.llewellyn import (
     ImpedanceParams,
     certificate,
     check_params,
@@ -27,6 +25,7 @@ from teleop.common.llewellyn import (
     lower_envelope,
     tail_frequency,
 )
+from teleop.common.errors import AnalysisError
 
 RT = 0.4  # round-trip delay of Sec. 4.6 and 4.7 [s]
 SEC46 = ImpedanceParams(Mm=0.2, Dm=20.0, Km=0.0, Ms=0.2, Ds=6.0, Ks=40.0, kp=1.0, kf=1.0,

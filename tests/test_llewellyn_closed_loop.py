@@ -11,11 +11,10 @@ from __future__ import annotations
 
 import pytest
 from _support import make_scenario
-
 from teleop.channel.schemes import make_scheme
+from teleop.common.analysis.llewellyn_tuning import TuningProblem, tune
+from teleop.common.analysis.metrics import run_metrics
 from teleop.common.errors import ConfigError
-from teleop.common.llewellyn_tuning import TuningProblem, tune
-from teleop.common.metrics import run_metrics
 from teleop.runner import run_inprocess
 
 GRIP = ["master.operator.stiffness=100", "master.operator.damping=2"]
@@ -63,7 +62,7 @@ def test_slave_impedance_times_three_is_refused_then_oscillates(tuning) -> None:
 
 def test_the_tuning_toml_snippet_is_a_scenario(tuning, tmp_path) -> None:
     # `teleop tune` writes [impedance] + [scheme]: a partial scenario the stations load.
-    from teleop.common.config import load_scenario
+    from teleop.common.runtime.scenario import load_scenario
     from teleop.tune import tuning_toml_text
 
     f = tmp_path / "tuning.toml"

@@ -1,4 +1,4 @@
-"""Tests of teleop.common.llewellyn_tuning: the tuning problem (4.31)."""
+"""Tests of teleop.common.analysis.llewellyn_tuning: the tuning problem (4.31)."""
 
 from __future__ import annotations
 
@@ -6,15 +6,14 @@ import math
 
 import numpy as np
 import pytest
-
-from teleop.common.errors import AnalysisError
-from teleop.common.llewellyn import (
+from teleop.common.analysis.llewellyn import (
     ImpedanceParams,
     critical_filter_constant,
     critical_stiffness,
     crossing_frequency,
 )
-from teleop.common.llewellyn_tuning import TuningProblem, tune
+from teleop.common.analysis.llewellyn_tuning import TuningProblem, tune
+from teleop.common.errors import AnalysisError
 
 SEC46_BOUNDS = dict(round_trip_delay=0.4, Dm_max=20.0, Ms_min=0.2)
 

@@ -7,7 +7,6 @@ import time
 
 import numpy as np
 import pytest
-
 from teleop.channel.loss import (
     LOSS_MODELS,
     BernoulliLoss,

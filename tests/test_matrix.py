@@ -13,8 +13,8 @@ from pathlib import Path
 import pytest
 from teleop.cli import main
 from teleop.matrix import execute, run_matrix
-from teleop.matrix_cell import DETERMINISTIC, CellJob, run_cell, scenario_toml
-from teleop.matrix_spec import MatrixError, load_matrix
+from teleop.matrix.cell import DETERMINISTIC, CellJob, run_cell, scenario_toml
+from teleop.matrix.spec import MatrixError, load_matrix
 
 DATA = Path(__file__).parent / "data"
 SMALL = DATA / "matrix_small.toml"
@@ -146,7 +146,7 @@ def test_only_reruns_one_cell_bit_for_bit(small_run, capsys) -> None:
     again = json.loads((cell_dir / "result.json").read_text())
     assert again["max_contact_force"] == float(rows[label]["max_contact_force"])
     # the scenario written for the cell loads back to the same scenario
-    from teleop.common.config import load_scenario
+    from teleop.common.runtime.scenario import load_scenario
 
     c = next(c for c in load_matrix(SMALL).cells if c.label == label)
     assert load_scenario(cell_dir / "scenario.toml") == c.scenario

@@ -1,4 +1,4 @@
-"""Tests of teleop.common.mcaplog: real MCAP files written and read back."""
+"""Tests of teleop.common.runtime.mcaplog: real MCAP files written and read back."""
 
 from __future__ import annotations
 
@@ -14,9 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 from mcap.reader import make_reader
-
 from teleop.common.errors import TeleopError
-from teleop.common.mcaplog import (
+from teleop.common.runtime.mcaplog import (
     McapLog,
     McapLogError,
     UnknownTopicError,
@@ -305,7 +304,7 @@ def test_finished_chunks_reach_the_os_while_the_log_is_open(tmp_path: Path) -> N
 
 _CHILD = """
 import sys, time
-from teleop.common.mcaplog import McapLog
+from teleop.common.runtime.mcaplog import McapLog
 log = McapLog(sys.argv[1], chunk_size=1 << 20, flush_interval_s=0.5,
               metadata={"station": {"role": "slave"}})
 log.add_topic("/slave/state", {"t": "number", "seq": "integer", "x_s": "array"})

@@ -7,12 +7,11 @@ import math
 import msgpack
 import numpy as np
 import pytest
-
 from teleop.channel.delay import make_delay_model
 from teleop.channel.link import Link
 from teleop.channel.loss import make_loss_model
 from teleop.common.errors import MessageError
-from teleop.common.messages import MessageCodec
+from teleop.common.wire.messages import MessageCodec
 
 LIMITS = {"position": 1.0, "velocity": 5.0, "force": 100.0}
 

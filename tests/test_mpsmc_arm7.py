@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 import pinocchio as pin
 import pytest
-from teleop.common.mpsmc import (
+from teleop.common.control.mpsmc import (
     MPSMC,
     DesiredDynamics,
     Impedance,
@@ -25,9 +25,9 @@ from teleop.common.mpsmc import (
     StribeckFriction,
     TorqueLimit,
 )
-from teleop.common.plants.arm import arm_plant
-from teleop.common.plants.contact import SiteForce
-from teleop.common.robot_model import RobotModel
+from teleop.common.control.robot_model import RobotModel
+from teleop.common.sim.plants.arm import arm_plant
+from teleop.common.sim.plants.contact import SiteForce
 
 Q_READY = np.array([0, -np.pi / 4, 0, -3 * np.pi / 4, 0, np.pi / 2, np.pi / 4])
 TCP = "panda_hand_tcp"

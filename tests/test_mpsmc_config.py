@@ -5,8 +5,8 @@ from __future__ import annotations
 import dataclasses
 
 import pytest
+from teleop.common.control.mpsmc import VARIANTS, MPSMCConfig
 from teleop.common.errors import ConfigError
-from teleop.common.mpsmc import VARIANTS, MPSMCConfig
 
 
 def test_defaults_are_valid_and_frozen():

@@ -6,8 +6,7 @@ import logging
 
 import numpy as np
 import pytest
-from teleop.common.errors import ConfigError
-from teleop.common.mpsmc import (
+from teleop.common.control.mpsmc import (
     MPSMC,
     Impedance,
     LinearInequality,
@@ -17,7 +16,8 @@ from teleop.common.mpsmc import (
     StribeckFriction,
     TorqueLimit,
 )
-from teleop.common.plants.planar4 import (
+from teleop.common.errors import ConfigError
+from teleop.common.sim.plants.planar4 import (
     EE_FRAME,
     JOINT3_FRAME,
     Q0,
@@ -151,7 +151,7 @@ def test_infeasible_limits_are_relaxed_then_fall_back(caplog):
     bad.relaxable = False
     ctrl = MPSMC(model, MPSMCConfig(fallback_damping=30.0), list(_tasks()), [bad])
     v = np.array([0.5, 0.0, -0.5, 0.0])
-    with caplog.at_level(logging.WARNING, logger="teleop.common.mpsmc.controller"):
+    with caplog.at_level(logging.WARNING, logger="teleop.common.control.mpsmc.controller"):
         out = ctrl.step(Q0, v)
     assert out.status == "fallback" and out.qp_status[0] in ("infeasible", "failed")
     np.testing.assert_allclose(out.tau, model.compute(Q0, v).g - 30.0 * v)  # documented safe command

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from teleop.common.control.mpsmc import StribeckFriction
 from teleop.common.errors import ModelError
-from teleop.common.mpsmc import StribeckFriction
 
 
 def _f(smoothing=0.0):

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from teleop.common.control.mpsmc import DesiredDynamics, Impedance
 from teleop.common.errors import ConfigError
-from teleop.common.mpsmc import DesiredDynamics, Impedance
 
 
 def test_impedance_expansion_and_checks():

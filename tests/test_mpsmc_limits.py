@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from teleop.common.errors import ConfigError
-from teleop.common.mpsmc import (
+from teleop.common.control.mpsmc import (
     ControlContext,
     ForbiddenBox,
     HalfSpaceLimit,
@@ -13,7 +12,8 @@ from teleop.common.mpsmc import (
     LinearInequality,
     TorqueLimit,
 )
-from teleop.common.plants.planar4 import JOINT3_FRAME, Q0, planar4_model
+from teleop.common.errors import ConfigError
+from teleop.common.sim.plants.planar4 import JOINT3_FRAME, Q0, planar4_model
 
 
 @pytest.fixture(scope="module")

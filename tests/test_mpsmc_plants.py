@@ -5,10 +5,11 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 import pytest
+from teleop.common.control.robot_model import RobotModel
 from teleop.common.errors import ConfigError
-from teleop.common.plants import MujocoPlant, PlantError, Wall
-from teleop.common.plants.arm import arm_plant
-from teleop.common.plants.planar4 import (
+from teleop.common.sim.plants import MujocoPlant, PlantError, Wall
+from teleop.common.sim.plants.arm import arm_plant
+from teleop.common.sim.plants.planar4 import (
     ESTIMATE,
     Q0,
     TRUE,
@@ -16,7 +17,6 @@ from teleop.common.plants.planar4 import (
     planar4_model,
     planar4_plant,
 )
-from teleop.common.robot_model import RobotModel
 
 
 def _mass_matrix(plant):

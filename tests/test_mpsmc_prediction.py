@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
-from teleop.common.mpsmc import DelayPredictor
+from teleop.common.control.mpsmc import DelayPredictor
 
 
 def test_prediction_is_the_exact_integrator_chain():

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from teleop.common.errors import ConfigError
-from teleop.common.mpsmc_sim import (
+from teleop.common.sim.mpsmc_sim import (
     SCENARIOS,
     WALL_Y,
     get_scenario,

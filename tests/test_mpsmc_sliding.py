@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from teleop.common.errors import ConfigError
-from teleop.common.mpsmc import (
+from teleop.common.control.mpsmc import (
     NominalVelocity,
     SuperTwisting,
     null_space_sum,
     smooth_sign,
     unit_vector,
 )
+from teleop.common.errors import ConfigError
 
 
 def test_smoothed_unit_vector_and_sign():

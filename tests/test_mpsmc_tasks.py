@@ -4,10 +4,15 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from teleop.common.control.mpsmc import (
+    Impedance,
+    JointTask,
+    OrientationTask,
+    PositionTask,
+)
+from teleop.common.control.robot_model import RobotModel
 from teleop.common.errors import ConfigError
-from teleop.common.mpsmc import Impedance, JointTask, OrientationTask, PositionTask
-from teleop.common.plants.planar4 import EE_FRAME, JOINT3_FRAME, Q0, planar4_model
-from teleop.common.robot_model import RobotModel
+from teleop.common.sim.plants.planar4 import EE_FRAME, JOINT3_FRAME, Q0, planar4_model
 
 H = 1e-6
 

@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 from _support import make_scenario
-
-from teleop.common.metrics import run_metrics
+from teleop.common.analysis.metrics import run_metrics
 from teleop.runner import run_inprocess
 
 

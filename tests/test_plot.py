@@ -6,9 +6,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from teleop import cli
-from teleop.common.mcaplog import McapLog
+from teleop.common.runtime.mcaplog import McapLog
 from teleop.plot import PlotError, build_figure, load_log, plot_logs
 
 MS = 1_000_000  # [ns]

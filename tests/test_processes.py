@@ -16,8 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from _support import SHORT_PRESS, make_scenario
-
-from teleop.common.mcaplog import is_complete, read_messages, read_topic_arrays
+from teleop.common.runtime.mcaplog import is_complete, read_messages, read_topic_arrays
 from teleop.demo import free_port, loopback_overrides
 from teleop.runner import run_inprocess
 

@@ -1,4 +1,4 @@
-"""Tests of teleop.common.robot_model: derivatives by finite differences, dynamics
+"""Tests of teleop.common.control.robot_model: derivatives by finite differences, dynamics
 against closed forms and independent pinocchio algorithms, perturbation, snapshot."""
 
 from __future__ import annotations
@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pinocchio as pin
 import pytest
+from teleop.common.control.robot_model import Kinematics, RobotModel, panda_urdf_path
 from teleop.common.errors import ModelError
-from teleop.common.robot_model import Kinematics, RobotModel, panda_urdf_path
 
 G0 = 9.81
 # planar 2R arm, links along x, joints about z, gravity along -y (as thesis Sec. 3.7)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 
 from teleop.cli import main
-from teleop.common.mcaplog import read_messages, read_metadata
+from teleop.common.runtime.mcaplog import read_messages, read_metadata
 
 
 def test_sim_writes_summary_plots_and_mcap(tmp_path, capsys):

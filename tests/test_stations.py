@@ -4,13 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
+from _support import make_scenario
 from teleop.channel.schemes.base import SlaveReference
 from teleop.master.station import IdealMaster
 from teleop.slave.environment import Wall
 from teleop.slave.station import IdealSlave
-
-from _support import make_scenario
 
 
 def test_wall_contact_law_3_81() -> None:

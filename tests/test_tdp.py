@@ -25,11 +25,11 @@ from teleop.channel.schemes.tdp import (
     TdpScheme,
     TdpSlavePort,
 )
-from teleop.common.config import load_scenario
 from teleop.common.errors import ConfigError, MessageError
-from teleop.common.messages import Message, MessageCodec
-from teleop.common.node import StationNode
-from teleop.common.ports import MASTER_STATE, SLAVE_STATE
+from teleop.common.runtime.node import StationNode
+from teleop.common.runtime.scenario import load_scenario
+from teleop.common.wire.messages import Message, MessageCodec
+from teleop.common.wire.ports import MASTER_STATE, SLAVE_STATE
 from teleop.runner import InprocRun, run_inprocess
 
 #: Fig. 4.5: Sec. 4.6 defaults (variable 20-200 ms delay each way) and a very stiff wall

@@ -1,17 +1,15 @@
-"""Tests of teleop.common.transparency: thesis Sec. 4.5, (4.33)-(4.37)."""
+"""Tests of teleop.common.analysis.transparency: thesis Sec. 4.5, (4.33)-(4.37)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 from scipy import signal
-
-from teleop.common.errors import AnalysisError
-from teleop.common.llewellyn import ImpedanceParams, hybrid_matrix
-from teleop.common.transparency import (
-    force_filter,
+from teleop.common.analysis.llewellyn import ImpedanceParams, hybrid_matrix
+from teleop.common.analysis.transparency import (
     force_fidelity,
     force_fidelity_rigid,
+    force_filter,
     master_impedance,
     slave_impedance,
     spring_damper_impedance,
@@ -19,6 +17,7 @@ from teleop.common.transparency import (
     transmitted_impedance_free,
     transmitted_impedance_rigid,
 )
+from teleop.common.errors import AnalysisError
 
 P = ImpedanceParams(Mm=0.2, Dm=20.0, Km=3.0, Ms=0.2, Ds=6.0, Ks=40.0, kp=1.5, kf=0.8, tau=0.0189)
 W = np.geomspace(1e-2, 1e4, 1500)

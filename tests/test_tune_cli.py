@@ -11,10 +11,9 @@ import tomllib
 from pathlib import Path
 
 import pytest
-
 from teleop.cli import main
-from teleop.common.llewellyn import ImpedanceParams, critical_stiffness
-from teleop.common.llewellyn_tuning import TuningProblem, tune
+from teleop.common.analysis.llewellyn import ImpedanceParams, critical_stiffness
+from teleop.common.analysis.llewellyn_tuning import TuningProblem, tune
 from teleop.tune import load_tuning_toml, tuning_toml_text
 
 TUNE_46 = ["tune", "--round-trip-delay", "0.4", "--Dm-max", "20", "--Ms-min", "0.2"]

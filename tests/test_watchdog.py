@@ -3,8 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
-
-from teleop.common.watchdog import Watchdog
+from teleop.common.runtime.watchdog import Watchdog
 
 MS = 1_000_000
 

@@ -16,8 +16,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-
-from teleop.common.messages import Message
+from teleop.common.wire.messages import Message
 
 __all__ = ["MasterPort", "MasterView", "Scheme", "SlavePort", "SlaveReference", "SlaveView"]
 

@@ -9,7 +9,7 @@ is given, or ``"auto"`` for the critical constant tau_c of (4.30).
 At start-up the tuning (``[impedance]`` plus tau) is checked against the scenario's
 worst-case round-trip delay (the two directions' delay bounds added, or the
 ``round_trip_delay`` the tuning was made for, whichever is larger) with the
-Llewellyn certificate of :mod:`teleop.common.llewellyn`; an unsafe tuning is refused
+Llewellyn certificate of :mod:`teleop.common.analysis.llewellyn`; an unsafe tuning is refused
 with the failing condition unless ``scenario.allow_unstable = true``.
 """
 
@@ -20,7 +20,6 @@ from typing import Any
 
 import numpy as np
 from scipy.linalg import expm
-
 from teleop.channel.schemes.base import (
     MasterPort,
     MasterView,
@@ -30,10 +29,14 @@ from teleop.channel.schemes.base import (
     SlaveView,
     reference_from,
 )
+from teleop.common.analysis.llewellyn import (
+    ImpedanceParams,
+    certificate,
+    critical_filter_constant,
+)
 from teleop.common.errors import AnalysisError, ConfigError
-from teleop.common.llewellyn import ImpedanceParams, certificate, critical_filter_constant
-from teleop.common.messages import Message
 from teleop.common.validate import number
+from teleop.common.wire.messages import Message
 
 
 def impedance_params(scenario: Any, tau: float = 0.0) -> ImpedanceParams:
@@ -139,7 +142,7 @@ class LlewellynScheme(Scheme):
         else:
             tau = number(raw, "scheme.tau", lo=0.0)
         scheme = cls(tau)
-        from teleop.common.config import max_delay
+        from teleop.channel.delay import max_delay
 
         declared = number(table.get("round_trip_delay", 0.0), "scheme.round_trip_delay", lo=0.0)
         d_rt = max(declared, max_delay(scenario, "master_to_slave") + max_delay(scenario, "slave_to_master"))

@@ -11,7 +11,6 @@ from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
-
 from teleop.channel.schemes.base import (
     MasterPort,
     MasterView,
@@ -22,7 +21,7 @@ from teleop.channel.schemes.base import (
     reference_from,
 )
 from teleop.common.errors import ConfigError
-from teleop.common.messages import Message
+from teleop.common.wire.messages import Message
 
 
 class PassMasterPort(MasterPort):

@@ -135,8 +135,8 @@ from teleop.channel.schemes.base import (
     SlaveView,
 )
 from teleop.common.errors import ConfigError, MessageError
-from teleop.common.messages import Message
 from teleop.common.validate import boolean, number
+from teleop.common.wire.messages import Message
 
 __all__ = ["ENERGY_FIELDS", "EnergyLedger", "TdpMasterPort", "TdpParams", "TdpScheme", "TdpSlavePort"]
 

@@ -1,7 +1,0 @@
-"""Simulated plants: a thin MuJoCo wrapper, compliant contact (3.81), the 4-DoF planar
-arm of Sec. 3.7 and a 7-DoF arm built from a pinocchio model."""
-
-from .contact import Wall
-from .mujoco_plant import Environment, MujocoPlant, PlantError
-
-__all__ = ["Environment", "MujocoPlant", "PlantError", "Wall"]

@@ -1,0 +1,200 @@
+"""Clocks that drive a :class:`~teleop.common.runtime.node.StationNode`.
+
+- :func:`lockstep_loop`: deterministic simulated time over a real transport. Before
+  step ``k`` (time ``t = k dt``) the node waits until the peer's clock (the highest
+  stamp received) reaches ``t``; packets are *accepted* (validated) as they arrive
+  and *admitted* to the channel models once simulated time reaches their stamp, so
+  every channel decision is taken in simulated time and the same scenario and seed
+  give identical logs whatever the real network did. No deadlock: each side only
+  waits for the peer to reach its own current time, and each publishes the state of
+  the time it has reached.
+- :func:`realtime_loop`: wall-clock steps at the configured rate, paced by sleeps
+  with a short busy tail (a pure Python spin starves Zenoh's threads of the GIL);
+  counts deadline misses (a step that ends after its period) and period jitter.
+- :class:`LockstepInbox` is shared by the lockstep loop and the in-process runner
+  so both make the same admissions.
+"""
+
+from __future__ import annotations
+
+import gc
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from teleop.channel.transport import Transport
+from teleop.common.errors import TeleopError
+from teleop.common.runtime.node import StationNode
+from teleop.common.wire.messages import Message
+
+__all__ = ["LockstepInbox", "LockstepTimeout", "LoopStats", "lockstep_loop", "realtime_loop"]
+
+
+class LockstepTimeout(TeleopError, TimeoutError):
+    """The peer did not reach the awaited simulated time within the wall timeout."""
+
+
+class LockstepInbox:
+    """Accepted packets waiting for simulated time to reach their stamp."""
+
+    def __init__(self, node: StationNode) -> None:
+        self.node = node
+        self._queue: list[Message] = []
+
+    def feed(self, packets: list[bytes], now_ns: int) -> None:
+        """Validates arriving packets (rejections logged at ``now_ns``)."""
+        link = self.node.link
+        for raw in packets:
+            msg = link.accept(raw, now_ns)
+            if msg is not None:
+                self._queue.append(msg)
+
+    def admit_until(self, t_ns: int) -> None:
+        """Admits, in sequence order, every queued packet stamped at or before ``t_ns``."""
+        q = self._queue
+        if not q:
+            return
+        q.sort(key=lambda m: m.seq)
+        link = self.node.link
+        keep = []
+        for m in q:
+            stamp = round(m.t * 1e9)
+            if stamp <= t_ns:
+                link.admit(m, stamp)
+            else:
+                keep.append(m)
+        self._queue = keep
+
+
+@dataclass
+class LoopStats:
+    """Timing of a run.
+
+    Attributes:
+        steps: control steps run.
+        wall_s: wall time of the loop [s].
+        deadline_misses: steps that ended after their period (real time).
+        step_times: duration of each step's work [s].
+        period_errors: start of each step minus its target [s] (real time).
+        waits: time spent waiting for the peer [s] (lockstep).
+    """
+
+    steps: int = 0
+    wall_s: float = 0.0
+    deadline_misses: int = 0
+    step_times: list[float] = field(default_factory=list)
+    period_errors: list[float] = field(default_factory=list)
+    waits: float = 0.0
+
+    def as_dict(self) -> dict[str, Any]:
+        st = np.array(self.step_times) if self.step_times else np.zeros(1)
+        pe = np.abs(np.array(self.period_errors)) if self.period_errors else np.zeros(1)
+        return {"steps": self.steps, "wall_s": self.wall_s, "deadline_misses": self.deadline_misses,
+                "deadline_miss_ratio": self.deadline_misses / max(1, self.steps),
+                "step_time_p50_s": float(np.percentile(st, 50)),
+                "step_time_p99_s": float(np.percentile(st, 99)),
+                "period_jitter_p99_s": float(np.percentile(pe, 99)),
+                "period_jitter_max_s": float(pe.max()), "wait_s": self.waits,
+                "steps_per_s": self.steps / self.wall_s if self.wall_s > 0 else 0.0}
+
+
+def n_steps(node: StationNode) -> int:
+    """Steps of the run: duration / period."""
+    return int(round(node.scenario.scenario.duration * 1e9)) // node.period_ns
+
+
+def lockstep_loop(node: StationNode, transport: Transport, *, timeout_s: float) -> LoopStats:
+    """Runs the node in lockstep with its peer over ``transport``.
+
+    Raises:
+        LockstepTimeout: the peer stopped advancing for ``timeout_s`` of wall time.
+    """
+    stats = LoopStats()
+    inbox = LockstepInbox(node)
+    steps = n_steps(node)
+    t_start = time.perf_counter()
+    node.publish()
+    link = node.link
+    for _ in range(steps):
+        t_ns = node.k * node.period_ns
+        inbox.feed(transport.drain(), t_ns)
+        if link.peer_clock_ns < t_ns:
+            w0 = time.perf_counter()
+            while link.peer_clock_ns < t_ns:
+                if not transport.wait(timeout_s):
+                    if transport.peer_done:
+                        break
+                    raise LockstepTimeout(
+                        f"{node.role}: peer clock stuck at {link.peer_clock_ns * 1e-9:.4f} s, "
+                        f"waiting for {t_ns * 1e-9:.4f} s (no packet for {timeout_s:g} s)")
+                inbox.feed(transport.drain(), t_ns)
+            stats.waits += time.perf_counter() - w0
+        inbox.admit_until(t_ns)
+        s0 = time.perf_counter()
+        node.step()
+        stats.step_times.append(time.perf_counter() - s0)
+        stats.steps += 1
+    stats.wall_s = time.perf_counter() - t_start
+    return stats
+
+
+def _fine_timer_slack() -> None:
+    """Asks Linux for 10 us timer slack (default 50 us), so sleeps end close to their
+    deadline and the busy tail can stay short; a no-op elsewhere."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(29, 10_000, 0, 0, 0)  # PR_SET_TIMERSLACK
+    except (OSError, AttributeError):
+        pass
+
+
+def realtime_loop(node: StationNode, transport: Transport, *, spin_s: float = 8e-5) -> LoopStats:
+    """Runs the node on the wall clock at its rate.
+
+    Each step ``k`` starts at ``start + k dt``: the loop sleeps until ``spin_s``
+    before it, then yields in a short busy tail. Arrivals and deliveries are taken
+    on the control grid ``k dt`` (a packet seen at step k with delay d is delivered at
+    the first step at or after ``k dt + d``); the logged lateness is the real start of
+    the delivering step minus that schedule. The station integrates its nominal
+    period.
+    """
+    stats = LoopStats()
+    steps = n_steps(node)
+    period = node.period_ns
+    link = node.link
+    rec = node.recorder
+    clock = time.perf_counter_ns
+    # Objects made during set-up (modules, models, sessions) never need the cyclic
+    # collector again: freezing them keeps its passes short inside the loop.
+    gc.collect()
+    gc.freeze()
+    _fine_timer_slack()
+    start = clock()
+    node.publish()
+    for k in range(steps):
+        target = start + k * period
+        remaining = target - clock()
+        if remaining > spin_s * 1e9:
+            time.sleep((remaining - spin_s * 1e9) * 1e-9)
+        while clock() < target:
+            time.sleep(0)
+        s0 = clock()
+        # Arrivals are taken on the control grid (the step at which the loop sees
+        # them), like deliveries: the schedule is then immune to the loop's jitter,
+        # which shows up as lateness against the real time s0 instead.
+        for raw in transport.drain():
+            link.ingest(raw, k * period)
+        node.step(wall_ns=s0 - start)
+        s1 = clock()
+        miss = s1 > target + period
+        err = (s0 - target) * 1e-9
+        stats.step_times.append((s1 - s0) * 1e-9)
+        stats.period_errors.append(err)
+        stats.deadline_misses += miss
+        stats.steps += 1
+        rec.write("/loop", (k + 1) * period, {"t": (k + 1) * period * 1e-9, "step_time": (s1 - s0) * 1e-9,
+                                              "period_error": err, "deadline_miss": bool(miss)})
+    stats.wall_s = (clock() - start) * 1e-9
+    return stats

@@ -1,0 +1,721 @@
+"""MCAP logs: one file per process, JSON messages on JSON-schema channels.
+
+Each station writes one MCAP file (:class:`McapLog`) that Foxglove opens as is:
+every topic is a channel with ``message_encoding="json"`` and a ``jsonschema``
+schema ``{"type": "object", "properties": {...}}`` built from the field types given
+to :meth:`McapLog.add_topic`.
+
+Crash safety:
+    Messages are grouped in chunks. A chunk is finished, and the file object flushed
+    to the operating system (``write(2)``, no ``fsync``), whenever its uncompressed
+    size exceeds ``chunk_size`` or ``flush_interval_s`` of wall time has passed since
+    the last finished chunk. Finished chunks are therefore already in the file when the
+    process is killed (even with SIGKILL): :func:`read_messages` reads such a
+    truncated file up to its last complete chunk and stops there cleanly. The time
+    check runs inside :meth:`McapLog.write`, so the loss window is
+    ``flush_interval_s`` plus the gap between two writes; a process that stops
+    writing for a long time should call :meth:`McapLog.flush`.
+
+Determinism:
+    Nothing in the file depends on the wall clock unless the caller writes it (the
+    mcap writer stores only the log/publish times it is given, and zstd output
+    depends only on its input), so the same sequence of calls gives a byte-identical
+    file **provided chunk boundaries do not depend on time**: lockstep runs that
+    compare logs by bytes must pass ``flush_interval_s=None`` (size-only chunking).
+
+Non-finite floats:
+    JSON has no NaN or infinity; such values are written as ``null`` (a strict JSON
+    parser, as Foxglove's, then still reads the message). :func:`read_messages`
+    returns them as ``None`` and :func:`read_topic_arrays` as ``nan``.
+
+Messages are read back in the order they were written (which is log-time order when
+the caller writes in time order).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import struct
+import time
+from collections.abc import Iterable, Iterator, Mapping
+from pathlib import Path
+from types import TracebackType
+from typing import IO, Any, Literal, NamedTuple
+
+import numpy as np
+from mcap.exceptions import InvalidMagic, McapError
+from mcap.opcode import Opcode
+from mcap.records import Channel, Message, Metadata, Schema
+from mcap.stream_reader import CRCValidationError, StreamReader
+from mcap.writer import CompressionType, Writer
+from teleop.common.errors import TeleopError
+
+__all__ = [
+    "FIELD_TYPES",
+    "LoggedMessage",
+    "McapLog",
+    "McapLogError",
+    "UnknownTopicError",
+    "is_complete",
+    "read_arrays",
+    "read_messages",
+    "read_metadata",
+    "read_topic_arrays",
+]
+
+#: Field type names accepted by :meth:`McapLog.add_topic` -> JSON-schema fragment.
+FIELD_TYPES: dict[str, dict[str, Any]] = {
+    "number": {"type": "number"},
+    "integer": {"type": "integer"},
+    "string": {"type": "string"},
+    "boolean": {"type": "boolean"},
+    "array": {"type": "array", "items": {"type": "number"}},
+}
+
+_COMPRESSION = {
+    "zstd": CompressionType.ZSTD,
+    "lz4": CompressionType.LZ4,
+    "none": CompressionType.NONE,
+}
+
+_MAGIC = b"\x89MCAP0\r\n"
+#: Bytes of a Message record besides its data: opcode 1 + length 8 + channel id 2
+#: + sequence 4 + log time 8 + publish time 8.
+_MESSAGE_OVERHEAD = 31
+#: Footer record (opcode 1 + length 8 + 3 fields of 8, 8, 4 bytes) then the magic.
+_FOOTER_TAIL = 1 + 8 + 20 + len(_MAGIC)
+#: Column name that :func:`read_topic_arrays` adds; a field may not use it.
+_LOG_TIME = "log_time"
+
+
+class McapLogError(TeleopError, ValueError):
+    """An MCAP log could not be written or read as asked.
+
+    Attributes:
+        path: the file concerned (``""`` if not applicable).
+    """
+
+    def __init__(self, path: str | os.PathLike[str], message: str) -> None:
+        self.path = str(path)
+        super().__init__(f"{self.path}: {message}" if self.path else message)
+
+
+class UnknownTopicError(McapLogError, KeyError):
+    """A topic that was never added (writer) or is absent from the file (reader).
+
+    Attributes:
+        topic: the unknown topic.
+        known: the topics that do exist.
+    """
+
+    def __init__(self, path: str | os.PathLike[str], topic: str, known: Iterable[str]) -> None:
+        self.topic = topic
+        self.known = tuple(known)
+        super().__init__(path, f"unknown topic {topic!r}; known topics: {list(self.known)}")
+
+    __str__ = Exception.__str__  # KeyError would repr-quote the message
+
+
+class LoggedMessage(NamedTuple):
+    """One message read back from a log.
+
+    Attributes:
+        topic: channel topic (``"/master/state"``).
+        log_time_ns: log time [ns].
+        publish_time_ns: publish time [ns].
+        data: the decoded JSON payload (arrays as lists, non-finite floats as None).
+    """
+
+    topic: str
+    log_time_ns: int
+    publish_time_ns: int
+    data: dict[str, Any]
+
+
+def _to_json(value: Any) -> Any:
+    """``default`` hook of the encoder: numpy arrays and scalars to Python values."""
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"cannot log a value of type {type(value).__name__}: {value!r}")
+
+
+def _finite(value: Any) -> Any:
+    """Copy of a payload value with non-finite floats replaced by None (slow path)."""
+    if isinstance(value, (np.ndarray, np.generic)):
+        value = value.tolist()
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, (list, tuple)):
+        return [_finite(v) for v in value]
+    if isinstance(value, Mapping):
+        return {k: _finite(v) for k, v in value.items()}
+    return value
+
+
+# Built once: json.dumps with non-default options builds a new encoder per call.
+_ENCODER = json.JSONEncoder(
+    separators=(",", ":"), allow_nan=False, check_circular=False, default=_to_json
+)
+_encode = _ENCODER.encode
+
+try:  # orjson formats floats about 10x faster; it writes NaN/inf as null like _finite
+    import orjson
+
+    _ORJSON_OPTS = orjson.OPT_SERIALIZE_NUMPY
+    _orjson_dumps = orjson.dumps
+except ImportError:  # pragma: no cover - orjson is a dependency; keep a pure fallback
+    _orjson_dumps = None
+
+
+class _Topic:
+    """Writer-side state of one channel."""
+
+    __slots__ = ("channel_id", "fields", "properties", "sequence")
+
+    def __init__(self, channel_id: int, properties: dict[str, str]) -> None:
+        self.channel_id = channel_id
+        self.properties = properties
+        self.fields = frozenset(properties)
+        self.sequence = 0
+
+
+class McapLog:
+    """One MCAP file per process.
+
+    Not thread-safe: write from one thread (the station's loop).
+
+    Args:
+        path: file to create (truncated if it exists).
+        metadata: metadata records written at the start, name -> {key: value}.
+        chunk_size: a chunk is finished once its uncompressed size exceeds this [bytes].
+        flush_interval_s: a chunk is also finished when this much wall time [s] has
+            passed since the last finished chunk; ``None`` disables it (size-only
+            chunking, required for byte-identical lockstep logs).
+        profile: MCAP header profile.
+        compression: chunk compression, ``"zstd"``, ``"lz4"`` or ``"none"``.
+
+    Raises:
+        McapLogError: a bad argument, or a metadata value that is not a string.
+        OSError: the file cannot be created.
+
+    Example:
+        >>> with McapLog(out / "slave.mcap", metadata={"station": {"role": "slave"}}) as log:
+        ...     log.add_topic("/slave/state", {"t": "number", "x_s": "array"})
+        ...     log.write("/slave/state", 0, {"t": 0.0, "x_s": np.zeros(3)})
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        *,
+        metadata: Mapping[str, Mapping[str, str]] = {},
+        chunk_size: int = 32 * 1024,
+        flush_interval_s: float | None = 0.5,
+        profile: str = "teleop",
+        compression: Literal["zstd", "lz4", "none"] = "zstd",
+    ) -> None:
+        self._path = Path(path)
+        if not isinstance(chunk_size, int) or chunk_size <= 0:
+            raise McapLogError(path, f"chunk_size must be a positive int [bytes], got {chunk_size!r}")
+        if flush_interval_s is not None and not (
+            isinstance(flush_interval_s, (int, float)) and flush_interval_s > 0
+        ):
+            raise McapLogError(
+                path, f"flush_interval_s must be > 0 [s] or None, got {flush_interval_s!r}"
+            )
+        if compression not in _COMPRESSION:
+            raise McapLogError(
+                path, f"unknown compression {compression!r}; known: {sorted(_COMPRESSION)}"
+            )
+        if not hasattr(Writer, "flush"):  # the public way to end a chunk (mcap 1.6 has it)
+            raise McapLogError(path, "the installed mcap lacks Writer.flush(); need mcap>=1.6")
+        self._chunk_size = chunk_size
+        self._flush_interval_s = None if flush_interval_s is None else float(flush_interval_s)
+        self._compression = compression
+        self._profile = profile
+        self._topics: dict[str, _Topic] = {}
+        self._pending = 0  # uncompressed bytes in the open chunk (our own count)
+        self._file: IO[bytes] = open(self._path, "wb")  # noqa: SIM115 - closed in close()
+        self._writer: Writer | None = None
+        try:
+            # The Writer never finishes a chunk on its own (its chunk_size is out of
+            # reach): we do it through the public Writer.flush(), which finishes the open
+            # chunk and flushes the stream, so every chunk boundary also reaches the OS.
+            writer = Writer(self._file, chunk_size=1 << 62, compression=_COMPRESSION[compression])
+            writer.start(profile=profile)
+        except BaseException:
+            self._file.close()
+            raise
+        self._writer = writer
+        self._last_chunk = time.monotonic()
+        try:
+            for name, data in metadata.items():
+                self.add_metadata(name, data)
+        except BaseException:
+            self.close()
+            raise
+
+    def __repr__(self) -> str:
+        state = "closed" if self._writer is None else "open"
+        return (
+            f"McapLog({str(self._path)!r}, chunk_size={self._chunk_size}, "
+            f"flush_interval_s={self._flush_interval_s}, compression={self._compression!r}, "
+            f"topics={list(self._topics)}, {state})"
+        )
+
+    @property
+    def path(self) -> Path:
+        """The file being written."""
+        return self._path
+
+    @property
+    def topics(self) -> dict[str, dict[str, str]]:
+        """Topic -> {field: type} of every topic added so far (a copy)."""
+        return {topic: dict(t.properties) for topic, t in self._topics.items()}
+
+    def _open_writer(self) -> Writer:
+        if self._writer is None:
+            raise McapLogError(self._path, "log is closed")
+        return self._writer
+
+    def add_topic(self, topic: str, properties: Mapping[str, str]) -> None:
+        """Declares a topic (a channel with its JSON schema).
+
+        Adding the same topic again with the same properties does nothing.
+
+        Args:
+            topic: channel topic, e.g. ``"/master/state"``; the schema is named after it
+                (``"master.state"``).
+            properties: field name -> one of :data:`FIELD_TYPES` (``"array"`` is an
+                array of numbers). Every message must carry exactly these fields.
+
+        Raises:
+            McapLogError: an unknown field type, a reserved field name, a topic
+                redefined with other properties, or a closed log.
+        """
+        writer = self._open_writer()
+        props = dict(properties)
+        for name, kind in props.items():
+            if kind not in FIELD_TYPES:
+                raise McapLogError(
+                    self._path,
+                    f"topic {topic!r} field {name!r}: unknown type {kind!r}; "
+                    f"known: {list(FIELD_TYPES)}",
+                )
+            if name == _LOG_TIME:
+                raise McapLogError(self._path, f"topic {topic!r}: field name {name!r} is reserved")
+        if topic in self._topics:
+            if self._topics[topic].properties != props:
+                raise McapLogError(
+                    self._path,
+                    f"topic {topic!r} already added with {self._topics[topic].properties}, "
+                    f"not {props}",
+                )
+            return
+        schema = {
+            "type": "object",
+            "properties": {name: FIELD_TYPES[kind] for name, kind in props.items()},
+        }
+        schema_bytes = json.dumps(schema, separators=(",", ":")).encode()
+        schema_name = topic.strip("/").replace("/", ".") or topic
+        schema_id = writer.register_schema(name=schema_name, encoding="jsonschema", data=schema_bytes)
+        channel_id = writer.register_channel(topic=topic, message_encoding="json", schema_id=schema_id)
+        self._topics[topic] = _Topic(channel_id, props)
+        # Schema and channel records sit in the open chunk too.
+        self._pending += len(schema_bytes) + len(schema_name) + 2 * len(topic) + 64
+
+    def write(
+        self,
+        topic: str,
+        log_time_ns: int,
+        payload: Mapping[str, Any],
+        *,
+        publish_time_ns: int | None = None,
+    ) -> None:
+        """Writes one message.
+
+        Args:
+            topic: a topic added with :meth:`add_topic`.
+            log_time_ns: log time [ns], an int >= 0.
+            payload: exactly the topic's fields; values are float, int, str, bool,
+                lists of floats, numpy arrays or numpy scalars.
+            publish_time_ns: publish time [ns]; defaults to ``log_time_ns``.
+
+        Raises:
+            UnknownTopicError: the topic was never added (a ``KeyError``).
+            McapLogError: missing or extra fields, a bad time, a value that cannot be
+                encoded, or a closed log.
+        """
+        try:
+            entry = self._topics[topic]
+        except KeyError:
+            raise UnknownTopicError(self._path, topic, self._topics) from None
+        writer = self._writer
+        if writer is None:
+            raise McapLogError(self._path, "log is closed")
+        if payload.keys() != entry.fields:
+            raise self._fields_error(topic, entry, payload)
+        if type(log_time_ns) is not int or log_time_ns < 0:
+            log_time_ns = self._check_time(topic, "log_time_ns", log_time_ns)
+        if publish_time_ns is None:
+            publish_time_ns = log_time_ns
+        elif type(publish_time_ns) is not int or publish_time_ns < 0:
+            publish_time_ns = self._check_time(topic, "publish_time_ns", publish_time_ns)
+        if type(payload) is not dict:
+            payload = dict(payload)
+        data: bytes
+        if _orjson_dumps is not None:
+            try:
+                data = _orjson_dumps(payload, option=_ORJSON_OPTS)
+            except TypeError as exc:  # orjson.JSONEncodeError is a TypeError
+                raise McapLogError(self._path, f"topic {topic!r}: {exc}") from None
+        else:
+            try:
+                text = _encode(payload)
+            except ValueError:  # a non-finite float: write it as null
+                text = _encode(_finite(payload))
+            except TypeError as exc:
+                raise McapLogError(self._path, f"topic {topic!r}: {exc}") from None
+            data = text.encode()
+        sequence = entry.sequence
+        entry.sequence = (sequence + 1) & 0xFFFFFFFF
+        writer.add_message(entry.channel_id, log_time_ns, data, publish_time_ns, sequence)
+        self._pending += _MESSAGE_OVERHEAD + len(data)
+        if self._pending > self._chunk_size or (
+            self._flush_interval_s is not None
+            and time.monotonic() - self._last_chunk >= self._flush_interval_s
+        ):
+            self.flush()
+
+    def _fields_error(self, topic: str, entry: _Topic, payload: Mapping[str, Any]) -> McapLogError:
+        missing = sorted(entry.fields - payload.keys())
+        extra = sorted(set(payload.keys()) - entry.fields)
+        return McapLogError(
+            self._path, f"topic {topic!r}: payload fields differ, missing {missing}, extra {extra}"
+        )
+
+    def _check_time(self, topic: str, name: str, value: Any) -> int:
+        try:
+            ns = int(value.__index__())  # ints and numpy integers, not floats
+        except (AttributeError, TypeError):
+            raise McapLogError(
+                self._path, f"topic {topic!r}: {name} must be an int [ns], got {value!r}"
+            ) from None
+        if not 0 <= ns < 1 << 64:
+            raise McapLogError(
+                self._path, f"topic {topic!r}: {name} must be in [0, 2**64) [ns], got {ns}"
+            )
+        return ns
+
+    def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
+        """Writes a metadata record and flushes it to the OS at once.
+
+        Args:
+            name: record name (``"scenario"``, ``"station"``, ``"versions"``).
+            data: key -> value, both strings.
+
+        Raises:
+            McapLogError: a non-string key or value, or a closed log.
+        """
+        writer = self._open_writer()
+        for key, value in data.items():
+            if not isinstance(key, str) or not isinstance(value, str):
+                raise McapLogError(
+                    self._path,
+                    f"metadata {name!r} key {key!r}: keys and values must be str, "
+                    f"got {type(key).__name__} -> {type(value).__name__}",
+                )
+        writer.add_metadata(name, dict(data))
+        self._file.flush()  # the record is outside any chunk: push it out now
+
+    def flush(self) -> None:
+        """Finishes the open chunk (if it holds a message) and flushes the file to the OS.
+
+        Raises:
+            McapLogError: the log is closed.
+        """
+        self._open_writer().flush()  # public mcap API: finish chunk + stream.flush()
+        self._pending = 0
+        self._last_chunk = time.monotonic()
+
+    def close(self) -> None:
+        """Finishes the last chunk, writes the summary and footer, closes the file.
+
+        Idempotent.
+        """
+        writer, self._writer = self._writer, None
+        if writer is None:
+            return
+        try:
+            writer.finish()
+        finally:
+            self._file.close()
+
+    def __enter__(self) -> McapLog:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+
+# --------------------------------------------------------------------------- reading
+
+
+class _Truncated(Exception):
+    """The file ended inside a record."""
+
+
+class _PrefixFile:
+    """Read-only file view whose short reads raise :class:`_Truncated`.
+
+    mcap's ``ReadDataStream`` raises only when a read returns nothing; a read cut in
+    the middle would otherwise hand a partial chunk to the decompressor.
+    """
+
+    def __init__(self, file: IO[bytes]) -> None:
+        self._file = file
+
+    def read(self, size: int = -1) -> bytes:
+        data = self._file.read(size)
+        if size >= 0 and len(data) < size:
+            raise _Truncated
+        return data
+
+
+def _records(path: str | os.PathLike[str], *, emit_chunks: bool) -> Iterator[Any]:
+    """Records of a complete or truncated MCAP file, in file order.
+
+    Stops cleanly at a truncation. Chunks are CRC-checked when broken up.
+
+    Raises:
+        McapLogError: the file is not MCAP or is corrupted (not merely truncated).
+        OSError: the file cannot be opened.
+    """
+    with open(path, "rb") as file:
+        reader = StreamReader(
+            _PrefixFile(file),  # type: ignore[arg-type]
+            emit_chunks=emit_chunks,
+            validate_crcs=not emit_chunks,
+        )
+        try:
+            yield from reader.records
+        except _Truncated:
+            return
+        except InvalidMagic:
+            raise McapLogError(path, "not an MCAP file (bad magic)") from None
+        except CRCValidationError as exc:
+            raise McapLogError(path, f"corrupted: {exc}") from None
+        except (McapError, struct.error, UnicodeDecodeError) as exc:
+            raise McapLogError(path, f"corrupted: {type(exc).__name__}: {exc}") from None
+
+
+class _Scan:
+    """One pass over a file's messages that also collects its channels and schemas."""
+
+    def __init__(self, path: str | os.PathLike[str], topics: Iterable[str] | None) -> None:
+        self.path = path
+        self.wanted = None if topics is None else frozenset(topics)
+        self.channels: dict[int, Channel] = {}
+        self.schemas: dict[int, Schema] = {}
+
+    def messages(self) -> Iterator[LoggedMessage]:
+        channels, schemas, wanted = self.channels, self.schemas, self.wanted
+        keep: dict[int, bool] = {}
+        loads = json.loads
+        for record in _records(self.path, emit_chunks=False):
+            if isinstance(record, Message):
+                channel = channels.get(record.channel_id)
+                if channel is None:
+                    raise McapLogError(
+                        self.path, f"message on channel {record.channel_id} before its channel record"
+                    )
+                if keep[record.channel_id]:
+                    yield LoggedMessage(
+                        channel.topic, record.log_time, record.publish_time, loads(record.data)
+                    )
+            elif isinstance(record, Channel):
+                channels[record.id] = record
+                keep[record.id] = wanted is None or record.topic in wanted
+            elif isinstance(record, Schema):
+                schemas[record.id] = record
+
+    def properties(self, topic: str) -> dict[str, str]:
+        """Field -> type name from the topic's JSON schema ({} if none or foreign)."""
+        for channel in self.channels.values():
+            if channel.topic == topic and channel.schema_id in self.schemas:
+                schema = self.schemas[channel.schema_id]
+                if schema.encoding != "jsonschema":
+                    return {}
+                try:
+                    props = json.loads(schema.data).get("properties", {})
+                    return {name: str(spec.get("type", "")) for name, spec in props.items()}
+                except (ValueError, AttributeError):
+                    return {}
+        return {}
+
+
+def read_messages(
+    path: str | os.PathLike[str], topics: Iterable[str] | None = None
+) -> Iterator[LoggedMessage]:
+    """Messages of a log, in file (write) order.
+
+    Works on complete files and on truncated files of killed processes: it yields
+    every message of every complete chunk and stops at the truncation.
+
+    Args:
+        path: the MCAP file.
+        topics: only these topics (all when None).
+
+    Yields:
+        :class:`LoggedMessage` per message.
+
+    Raises:
+        McapLogError: not an MCAP file, or corrupted.
+        OSError: the file cannot be opened.
+    """
+    return _Scan(path, topics).messages()
+
+
+def read_metadata(path: str | os.PathLike[str]) -> dict[str, dict[str, str]]:
+    """Metadata records of a log, name -> {key: value} (a later record of the same
+    name replaces an earlier one).
+
+    Tolerant of truncated files: returns the records before the truncation.
+
+    Raises:
+        McapLogError: not an MCAP file, or corrupted.
+        OSError: the file cannot be opened.
+    """
+    out: dict[str, dict[str, str]] = {}
+    for record in _records(path, emit_chunks=True):  # chunks are skipped undecoded
+        if isinstance(record, Metadata):
+            out[record.name] = dict(record.metadata)
+    return out
+
+
+def _column(values: list[Any], kind: str, topic: str, field: str, path: Any) -> np.ndarray:
+    try:
+        if kind in ("number", "array"):
+            column = np.asarray(values, dtype=np.float64)  # None -> nan
+            if kind == "array" and column.ndim == 1 and column.size == 0:
+                column = column.reshape(0, 0)
+            return column
+        if kind == "integer":
+            return np.asarray(values, dtype=np.int64)
+        if kind == "boolean":
+            return np.asarray(values, dtype=bool)
+        if kind == "string":
+            return np.asarray(values, dtype=str)
+        return np.asarray(values)
+    except (ValueError, TypeError) as exc:
+        raise McapLogError(path, f"topic {topic!r} field {field!r} cannot be stacked: {exc}") from None
+
+
+def read_arrays(
+    path: str | os.PathLike[str], topics: Iterable[str] | None = None
+) -> dict[str, dict[str, np.ndarray]]:
+    """Columns of several topics in one pass (see :func:`read_topic_arrays`).
+
+    Args:
+        path: the MCAP file (complete or truncated).
+        topics: only these topics (all channels of the file when None); a requested
+            topic absent from the file is left out of the result.
+
+    Returns:
+        topic -> columns, for every channel of the file (among ``topics``), including
+        channels with no message (columns of length 0).
+
+    Raises:
+        McapLogError: not an MCAP file, corrupted, or a field that cannot be stacked.
+        OSError: the file cannot be opened.
+    """
+    scan = _Scan(path, topics)
+    times: dict[str, list[int]] = {}
+    fields: dict[str, dict[str, list[Any]]] = {}
+    for msg in scan.messages():
+        t = times.get(msg.topic)
+        if t is None:
+            t = times[msg.topic] = []
+            fields[msg.topic] = {}
+        cols = fields[msg.topic]
+        n = len(t)
+        t.append(msg.log_time_ns)
+        for name, value in msg.data.items():
+            col = cols.get(name)
+            if col is None:  # a field that earlier messages lacked
+                col = cols[name] = [None] * n
+            col.append(value)
+        for name, col in cols.items():
+            if len(col) == n:  # a field this message lacks
+                col.append(None)
+    out: dict[str, dict[str, np.ndarray]] = {}
+    for channel in scan.channels.values():
+        topic = channel.topic
+        if scan.wanted is not None and topic not in scan.wanted:
+            continue
+        kinds = scan.properties(topic)
+        result = {_LOG_TIME: np.asarray(times.get(topic, []), dtype=np.int64) * 1e-9}
+        cols = fields.get(topic, {})
+        for name in list(kinds) + [n for n in cols if n not in kinds]:
+            result[name] = _column(cols.get(name, []), kinds.get(name, ""), topic, name, path)
+        out[topic] = result
+    return out
+
+
+def read_topic_arrays(path: str | os.PathLike[str], topic: str) -> dict[str, np.ndarray]:
+    """One topic as columns.
+
+    Args:
+        path: the MCAP file (complete or truncated).
+        topic: the topic to read.
+
+    Returns:
+        ``"log_time"``: log times [s], shape (N,) float; then each field of the topic's
+        schema (and any other field found): ``"number"`` -> float (N,) with nan for
+        null, ``"integer"`` -> int64 (N,), ``"boolean"`` -> bool (N,), ``"string"`` ->
+        str (N,), ``"array"`` -> float (N, k) (shape (0, 0) when N = 0).
+
+    Raises:
+        UnknownTopicError: the file has no such channel (a ``KeyError``).
+        McapLogError: not an MCAP file, corrupted, or a field that cannot be stacked.
+        OSError: the file cannot be opened.
+    """
+    arrays = read_arrays(path, [topic])
+    if topic not in arrays:
+        raise UnknownTopicError(path, topic, sorted({ch.topic for ch in _channels(path)}))
+    return arrays[topic]
+
+
+def _channels(path: str | os.PathLike[str]) -> list[Channel]:
+    """Channel records of a file (chunks decoded, messages skipped)."""
+    return [r for r in _records(path, emit_chunks=False) if isinstance(r, Channel)]
+
+
+def is_complete(path: str | os.PathLike[str]) -> bool:
+    """Whether the file ends with a footer record and the closing magic (a log that
+    was closed, not a killed process's).
+
+    Raises:
+        OSError: the file cannot be opened.
+    """
+    with open(path, "rb") as file:
+        size = file.seek(0, os.SEEK_END)
+        if size < len(_MAGIC) + _FOOTER_TAIL:
+            return False
+        file.seek(0)
+        if file.read(len(_MAGIC)) != _MAGIC:
+            return False
+        file.seek(size - _FOOTER_TAIL)
+        tail = file.read(_FOOTER_TAIL)
+    opcode, length = struct.unpack_from("<BQ", tail)
+    return opcode == Opcode.FOOTER and length == 20 and tail.endswith(_MAGIC)
+

@@ -1,0 +1,134 @@
+"""A station process: scenario in, Zenoh session, control loop, MCAP log out.
+
+``teleop master`` and ``teleop slave`` both come here. Order of events: load and
+validate the scenario (a bad one fails before anything opens); build the node (the
+scheme's start-up check runs here); open the log and the Zenoh session; handshake with
+the peer; run the loop (lockstep or real time); say ``bye``; close the log and the
+session. The session and the log are closed on every exit path: normal end, an
+error, SIGINT or SIGTERM (an open zenoh-python session would keep the process alive).
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import logging
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from teleop.common.errors import TeleopError
+from teleop.common.runtime.mcaplog import McapLog
+from teleop.common.runtime.scenario import load_scenario
+from teleop.common.runtime.versions import log_metadata
+from teleop.common.scenario.config import Scenario
+from teleop.common.wire.ports import keys
+
+__all__ = ["add_station_arguments", "fingerprint", "run_station", "run_station_cli"]
+
+log = logging.getLogger("teleop")
+
+
+def add_station_arguments(p: argparse.ArgumentParser) -> None:
+    """Options shared by ``teleop master`` and ``teleop slave``."""
+    p.add_argument("--scenario", "-s", metavar="FILE", help="TOML scenario (default: the built-in Sec. 4.6 scenario)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a scenario key, e.g. --set slave.environment.stiffness=600 (repeatable)")
+    p.add_argument("--out", "-o", metavar="DIR", default=".", help="directory for ROLE.mcap and ROLE.json (default: .)")
+    p.add_argument("--quiet", "-q", action="store_true", help="print nothing but errors")
+
+
+def fingerprint(scenario: Scenario) -> str:
+    """Hash of everything both stations must agree on (the scenario less ``transport``)."""
+    d = scenario.to_dict()
+    d.pop("transport", None)
+    return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
+
+
+class _Terminated(SystemExit):
+    pass
+
+
+def _on_sigterm(signum: int, frame: Any) -> None:
+    raise _Terminated(128 + signum)
+
+
+def run_station(role: str, scenario: Scenario, out_dir: str | Path) -> dict[str, Any]:
+    """Runs one station process to the end of the scenario.
+
+    Returns:
+        The station's report (also written to ``out_dir/ROLE.json``): loop timing,
+        channel counters, watchdog trips.
+    """
+    from teleop.channel.transport import ZenohTransport
+    from teleop.common.runtime.drivers import lockstep_loop, realtime_loop
+    from teleop.common.runtime.node import StationNode
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    lockstep = scenario.scenario.clock == "lockstep"
+    old = signal.signal(signal.SIGTERM, _on_sigterm)
+    mlog = McapLog(out / f"{role}.mcap", chunk_size=scenario.log.chunk_size,
+                   flush_interval_s=None if lockstep else scenario.log.flush_interval,
+                   metadata=log_metadata(scenario))
+    node: StationNode | None = None
+    try:
+        transport_box: list[Any] = []
+        node = StationNode(role, scenario, send=lambda b: transport_box[0].send(b),
+                           schedule="stamp" if lockstep else "arrival", log=mlog,
+                           wall_clock=not lockstep)
+        with ZenohTransport(scenario.transport, role, keys(scenario.transport.key_prefix),
+                            lockstep=lockstep, base_dir=scenario.base_dir) as transport:
+            transport_box.append(transport)
+            t0 = time.perf_counter()
+            transport.handshake(fingerprint(scenario), scenario.transport.startup_timeout)
+            log.info("%s: peer found after %.3f s", role, time.perf_counter() - t0)
+            try:
+                if lockstep:
+                    stats = lockstep_loop(node, transport, timeout_s=scenario.transport.lockstep_timeout)
+                else:
+                    stats = realtime_loop(node, transport)
+            finally:
+                transport.bye()
+        report = {"role": role, "clock": scenario.scenario.clock, "loop": stats.as_dict(),
+                  "channel": node.counters(), "node": repr(node)}
+        (out / f"{role}.json").write_text(json.dumps(report, indent=2))
+        return report
+    finally:
+        if node is not None:
+            node.close()  # the station (viewer, renderer) and the log
+        mlog.close()  # idempotent; also when the node could not be built
+        signal.signal(signal.SIGTERM, old)
+
+
+def run_station_cli(role: str, args: argparse.Namespace) -> int:
+    """``teleop master|slave``: exit 0 on success, 2 on a bad scenario, 1 on a run error."""
+    logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO,
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    try:
+        scenario = load_scenario(args.scenario, args.overrides)
+        # Build everything that can fail on configuration before any I/O.
+        from teleop.common.runtime.node import StationNode
+
+        StationNode(role, scenario, send=lambda b: None, schedule="stamp").close()
+    except TeleopError as exc:
+        print(f"teleop {role}: error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        report = run_station(role, scenario, args.out)
+    except KeyboardInterrupt:
+        print(f"teleop {role}: interrupted", file=sys.stderr)
+        return 130
+    except TeleopError as exc:
+        print(f"teleop {role}: error: {exc}", file=sys.stderr)
+        return 1
+    if not args.quiet:
+        loop = report["loop"]
+        ch = report["channel"]
+        print(f"{role}: {loop['steps']} steps in {loop['wall_s']:.2f} s, deadline misses "
+              f"{loop['deadline_misses']}, received {ch['received']} delivered {ch['delivered']} "
+              f"dropped {ch['dropped']} rejected {ch['rejected']}, watchdog trips {ch['watchdog_trips']}")
+    return 0

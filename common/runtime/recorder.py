@@ -1,0 +1,72 @@
+"""Where a station node writes what it logs: an MCAP file, memory, or both.
+
+Topics and fields (times [s], vectors of length dof) — the MCAP schema and the
+in-memory columns are the same, so metrics read either:
+
+- ``/master/state``: t, seq, x_m, v_m, F_h, F_fb, x_ref — also the send record: the
+  state at stamp ``t`` went out as packet ``seq``
+- ``/slave/state``: t, seq, x_s, v_s, F_e, x_ref, contact
+- ``/channel/rx``: t, seq, stamp, event, injected_delay, measured_delay, lateness, reason
+- ``/scheme``: t plus the scheme port's internal fields
+- ``/watchdog``: t, event, silence
+- ``/loop``: t, step_time, period_error, deadline_miss (real-time runs)
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+from teleop.common.runtime.mcaplog import McapLog
+
+__all__ = ["Recorder", "STATE_TOPICS"]
+
+STATE_TOPICS: dict[str, dict[str, str]] = {
+    "/master/state": {"t": "number", "seq": "integer", "x_m": "array", "v_m": "array", "F_h": "array",
+                      "F_fb": "array", "x_ref": "array"},
+    "/slave/state": {"t": "number", "seq": "integer", "x_s": "array", "v_s": "array", "F_e": "array",
+                     "x_ref": "array", "contact": "boolean"},
+    "/channel/rx": {"t": "number", "seq": "integer", "stamp": "number", "event": "string",
+                    "injected_delay": "number", "measured_delay": "number", "lateness": "number",
+                    "reason": "string"},
+    "/watchdog": {"t": "number", "event": "string", "silence": "number"},
+    "/loop": {"t": "number", "step_time": "number", "period_error": "number",
+              "deadline_miss": "boolean"},
+}
+
+
+class Recorder:
+    """Fan-out of logged records to an MCAP log and/or in-memory columns.
+
+    Args:
+        log: the MCAP log, or None.
+        memory: keep every record in memory (:meth:`columns`), for metrics.
+        topics: topic -> field types (``/scheme`` fields added by the node).
+    """
+
+    def __init__(self, log: McapLog | None, memory: bool, topics: Mapping[str, Mapping[str, str]]) -> None:
+        self.log = log
+        self.memory = memory
+        self._rows: dict[str, list[Mapping[str, Any]]] = {t: [] for t in topics}
+        if log is not None:
+            for topic, props in topics.items():
+                log.add_topic(topic, props)
+
+    def write(self, topic: str, time_ns: int, payload: Mapping[str, Any]) -> None:
+        """Records one message on ``topic`` at ``time_ns``."""
+        if self.log is not None:
+            self.log.write(topic, time_ns, payload)
+        if self.memory:
+            self._rows[topic].append(payload)
+
+    def columns(self, topic: str) -> dict[str, np.ndarray]:
+        """In-memory records of ``topic`` as columns (vectors stacked to (N, dof))."""
+        rows = self._rows.get(topic, [])
+        if not rows:
+            return {}
+        return {k: np.array([r[k] for r in rows]) for k in rows[0]}
+
+    def close(self) -> None:
+        if self.log is not None:
+            self.log.close()

@@ -1,0 +1,202 @@
+"""A thin MuJoCo plant wrapper (dm_control ``Physics`` style).
+
+It exchanges with the controller only what real hardware would: joint positions and
+velocities out, joint torques in, and the readings of explicit sensors (an
+end-effector force sensor). It never exposes the model's inertial parameters to the
+control code. Joint friction (3.78) and environment forces are applied as generalised
+forces at every physics step; an actuation delay of d control periods is a FIFO of
+torque commands. MuJoCo warnings (bad qacc, non-finite state, ...) raise
+:class:`PlantError`.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Sequence
+from typing import Protocol
+
+import mujoco
+import numpy as np
+from teleop.common.control.mpsmc.friction import StribeckFriction
+from teleop.common.errors import ConfigError, TeleopError
+
+__all__ = ["Environment", "MujocoPlant", "PlantError"]
+
+
+class PlantError(TeleopError, RuntimeError):
+    """The simulation diverged or MuJoCo raised a warning.
+
+    Attributes:
+        time: simulation time of the failure [s].
+        warnings: names of the MuJoCo warnings that fired.
+    """
+
+    def __init__(self, message: str, time: float = float("nan"), warnings: Sequence[str] = ()) -> None:
+        self.time = time
+        self.warnings = tuple(warnings)
+        super().__init__(f"t={time:.4f} s: {message}")
+
+
+class Environment(Protocol):
+    """Something that pushes on the robot (a wall, a hand): called every physics step."""
+
+    def apply(self, plant: MujocoPlant, qfrc: np.ndarray) -> None:
+        """Add this environment's generalised force to ``qfrc`` (shape (nv,))."""
+
+
+_WARNINGS = [(int(getattr(mujoco.mjtWarning, n)), n) for n in dir(mujoco.mjtWarning) if n.startswith("mjWARN_")]
+
+
+class MujocoPlant:
+    """MuJoCo model stepped at a control period that is a whole number of physics steps.
+
+    Args:
+        model: compiled :class:`mujoco.MjModel` or an MJCF string.
+        control_dt: controller period [s]; must be a whole multiple of the model timestep.
+        friction: true joint friction (3.78) applied as ``-τ_f(q̇)`` (None: none).
+        delay_steps: actuation delay d [periods]: the torque given to :meth:`step` at
+            tick k acts during tick k+d.
+        environments: external force generators, called at every physics step.
+
+    Raises:
+        ConfigError: period not a whole multiple of the timestep, bad delay, bad friction size.
+    """
+
+    def __init__(
+        self,
+        model: mujoco.MjModel | str,
+        control_dt: float,
+        *,
+        friction: StribeckFriction | None = None,
+        delay_steps: int = 0,
+        environments: Sequence[Environment] = (),
+    ) -> None:
+        self.model = mujoco.MjModel.from_xml_string(model) if isinstance(model, str) else model
+        self.data = mujoco.MjData(self.model)
+        ts = float(self.model.opt.timestep)
+        ratio = control_dt / ts
+        if not (np.isfinite(control_dt) and control_dt > 0) or abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio) or round(ratio) < 1:
+            raise ConfigError(
+                "control_dt",
+                f"control period {control_dt} s is not a whole multiple of the physics step {ts} s",
+            )
+        self.control_dt = float(control_dt)
+        self.substeps = round(ratio)
+        self.nv = int(self.model.nv)
+        if friction is not None and friction.n != self.nv:
+            raise ConfigError("plant.friction", f"has {friction.n} joints, model has nv={self.nv}")
+        self.friction = friction
+        if not isinstance(delay_steps, int) or delay_steps < 0:
+            raise ConfigError("plant.delay_steps", f"must be an integer >= 0, got {delay_steps!r}")
+        self.delay_steps = delay_steps
+        self._fifo: deque[np.ndarray] = deque()
+        self.environments = list(environments)
+        self._qfrc = np.zeros(self.nv)
+        self.applied_torque = np.zeros(self.nv)  #: actuator torque of the last tick [N m]
+        self.joint_names = tuple(self.model.joint(i).name for i in range(self.model.njnt))
+        self._warn0 = self._warning_counts()
+        self._t_start = 0.0
+
+    # ------------------------------------------------------------- accessors
+    @property
+    def time(self) -> float:
+        """Simulation time [s]."""
+        return float(self.data.time)
+
+    @property
+    def q(self) -> np.ndarray:
+        """Joint positions, shape (nq,) [rad] (a copy: the 'encoder reading')."""
+        return self.data.qpos.copy()
+
+    @property
+    def v(self) -> np.ndarray:
+        """Joint velocities, shape (nv,) [rad/s] (a copy)."""
+        return self.data.qvel.copy()
+
+    def site_id(self, name: str) -> int:
+        """Index of a site by name (ConfigError listing the sites if unknown)."""
+        sid = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_SITE, name)
+        if sid < 0:
+            names = [self.model.site(i).name for i in range(self.model.nsite)]
+            raise ConfigError("site", f"unknown site {name!r}; sites: {names}")
+        return sid
+
+    def site_position(self, name: str) -> np.ndarray:
+        """World position of a site, shape (3,) [m]."""
+        return self.data.site_xpos[self.site_id(name)].copy()
+
+    def site_rotation(self, name: str) -> np.ndarray:
+        """World rotation of a site, shape (3, 3)."""
+        return self.data.site_xmat[self.site_id(name)].reshape(3, 3).copy()
+
+    def site_velocity(self, name: str) -> np.ndarray:
+        """World linear velocity of a site, shape (3,) [m/s]."""
+        v6 = np.zeros(6)
+        mujoco.mj_objectVelocity(self.model, self.data, mujoco.mjtObj.mjOBJ_SITE, self.site_id(name), v6, 0)
+        return v6[3:].copy()
+
+    # ------------------------------------------------------------- stepping
+    def reset(self, q: np.ndarray, v: np.ndarray | None = None) -> None:
+        """Set the state (time 0), clear the delay line and forward the kinematics."""
+        mujoco.mj_resetData(self.model, self.data)
+        self.data.qpos[:] = q
+        self.data.qvel[:] = 0.0 if v is None else v
+        self._fifo.clear()
+        mujoco.mj_forward(self.model, self.data)
+        self._warn0 = self._warning_counts()
+
+    def prime_delay(self, tau: np.ndarray) -> None:
+        """Fill the delay line with ``tau`` (the command held before t_0)."""
+        self._fifo.clear()
+        for _ in range(self.delay_steps):
+            self._fifo.append(np.array(tau, dtype=float))
+
+    def step(self, tau: np.ndarray) -> None:
+        """Advance one control period with the commanded joint torque ``tau`` (shape (nv,)).
+
+        Raises:
+            PlantError: a MuJoCo warning fired or the state became non-finite.
+        """
+        tau = np.asarray(tau, dtype=float).reshape(self.nv)
+        if not np.all(np.isfinite(tau)):
+            raise PlantError(f"non-finite torque command {tau}", self.time)
+        if self.delay_steps:
+            if not self._fifo:
+                self.prime_delay(tau)
+            self._fifo.append(tau.copy())
+            tau = self._fifo.popleft()
+        self.applied_torque = tau
+        d = self.data
+        self._t_start = float(d.time)
+        m = self.model
+        for _ in range(self.substeps):
+            # mj_step1 computes the position/velocity stages, so friction and the
+            # environments see the current state; mj_step2 then integrates.
+            mujoco.mj_step1(m, d)
+            qfrc = tau.copy()
+            if self.friction is not None:
+                qfrc -= self.friction.torque(d.qvel)
+            for env in self.environments:
+                env.apply(self, qfrc)
+            d.qfrc_applied[:] = qfrc
+            mujoco.mj_step2(m, d)
+        self._check()
+
+    def _warning_counts(self) -> np.ndarray:
+        return np.array([self.data.warning[i].number for i, _ in _WARNINGS])
+
+    def _check(self) -> None:
+        counts = self._warning_counts()
+        fired = [n for (i, n), c, c0 in zip(_WARNINGS, counts, self._warn0) if c > c0]
+        if fired:
+            self._warn0 = counts
+            # MuJoCo resets the data on a bad qacc: report the time the tick started
+            raise PlantError("MuJoCo warning(s) " + ", ".join(fired), self._t_start, fired)
+        if not (np.all(np.isfinite(self.data.qpos)) and np.all(np.isfinite(self.data.qvel))):
+            raise PlantError("non-finite state", self.time)
+
+    def __repr__(self) -> str:
+        return (
+            f"MujocoPlant(nv={self.nv}, timestep={self.model.opt.timestep}, substeps={self.substeps}, "
+            f"delay_steps={self.delay_steps}, friction={self.friction!r}, environments={self.environments!r})"
+        )
