@@ -1,0 +1,1 @@
+"""Simulated plants in MuJoCo and the chapter-3 simulations."""

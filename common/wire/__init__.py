@@ -1,0 +1,1 @@
+"""The wire format: Zenoh keys (ports) and validated msgpack messages."""
