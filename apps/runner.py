@@ -16,6 +16,7 @@ from typing import Any
 
 import teleop.master  # noqa: F401  (registers the master station factory)
 import teleop.slave  # noqa: F401  (registers the slave station factory)
+from teleop.channel.run_identity import new_run_id
 from teleop.channel.transport import LoopbackPair
 from teleop.common.runtime.drivers import LockstepInbox, n_steps
 from teleop.common.runtime.mcaplog import McapLog
@@ -54,11 +55,12 @@ def run_inprocess(scenario: Scenario, *, log_dir: str | Path | None = None,
         for role in logs:
             logs[role] = McapLog(Path(log_dir) / f"{role}.mcap", chunk_size=scenario.log.chunk_size,
                                  flush_interval_s=None, metadata=log_metadata(scenario))
+    run_id = new_run_id()  # no handshake here: a fresh id all the same (never in a logged message)
     try:
         master = StationNode("master", scenario, send=pair.master.send, schedule="stamp",
-                             log=logs["master"], memory=memory)
+                             log=logs["master"], memory=memory, run_id=run_id)
         slave = StationNode("slave", scenario, send=pair.slave.send, schedule="stamp",
-                            log=logs["slave"], memory=memory)
+                            log=logs["slave"], memory=memory, run_id=run_id)
         t0 = time.perf_counter()
         inbox = {"master": LockstepInbox(master), "slave": LockstepInbox(slave)}
         ends = {"master": n_steps(master), "slave": n_steps(slave)}

@@ -3,10 +3,14 @@
 Each station owns one :class:`Link` for the direction towards it. A raw packet from
 the transport goes through, in order:
 
-1. **validation** (:class:`~teleop.common.wire.messages.MessageCodec`, then the scheme's
-   own check): a malformed message is *rejected*, counted by reason, logged, never
-   applied;
-2. **duplicate check**: a sequence number already seen is a *duplicate*;
+1. **validation** (:class:`~teleop.common.wire.messages.MessageCodec`: form, run id,
+   bounds; then :class:`~teleop.channel.sanity.Sanity`: sequence window, stamp, step,
+   workspace, jumps; then the scheme's own check): a bad message is *rejected*,
+   counted by reason, logged, never applied, and moves nothing (not the peer clock,
+   not the newest sequence number, not the jump anchor). No packet, whatever its
+   bytes, raises out of :meth:`Link.accept`;
+2. **duplicate check**: a sequence number already seen is a *duplicate* (the set of
+   seen numbers is bounded: the sanity window rejects older ones as *stale*);
 3. **loss model**: the direction's :class:`~teleop.channel.loss.LossModel` decides
    from the sequence number whether the packet is *dropped*;
 4. **delay model**: the packet is scheduled for delivery at
@@ -39,6 +43,7 @@ from typing import Any, Literal
 
 from teleop.channel.delay import DelayModel
 from teleop.channel.loss import LossModel
+from teleop.channel.sanity import Sanity
 from teleop.common.errors import MessageError
 from teleop.common.wire.messages import Message, MessageCodec
 
@@ -79,12 +84,15 @@ class Link:
         schedule: ``"stamp"`` (lockstep) or ``"arrival"`` (real time), see module doc.
         check: extra validation of the scheme (raises MessageError), or None.
         on_event: sink of channel events, or None.
+        sanity: the sequence/time/plausibility checks, or None (none but the codec's).
+        seen_cap: most sequence numbers kept for the duplicate check.
     """
 
     def __init__(self, codec: MessageCodec, delay: DelayModel, loss: LossModel, *,
                  schedule: Literal["stamp", "arrival"],
                  check: Callable[[Message], None] | None = None,
-                 on_event: EventSink | None = None) -> None:
+                 on_event: EventSink | None = None, sanity: Sanity | None = None,
+                 seen_cap: int = 200_000) -> None:
         self.codec = codec
         self.delay = delay
         self.loss = loss
@@ -92,8 +100,11 @@ class Link:
         self._check = check
         self._on_event = on_event
         self._pending: list[tuple[int, int, Message, float]] = []
+        self.sanity = sanity
         self._seen_max = -1
         self._seen: set[int] = set()
+        self._seen_cap = max(16, seen_cap)
+        self._seen_floor = -1
         self.latest: Message | None = None
         self.latest_delivery_ns: int | None = None
         #: highest stamp [ns] of any valid packet received (lost ones included):
@@ -112,13 +123,13 @@ class Link:
                             "injected_delay": injected, "measured_delay": measured,
                             "lateness": lateness, "reason": reason})
 
-    def ingest(self, raw: bytes, arrival_ns: int) -> None:
+    def ingest(self, raw: bytes, arrival_ns: int, clock_ns: int | None = None) -> None:
         """Takes one raw packet from the transport: :meth:`accept` then :meth:`admit`."""
-        msg = self.accept(raw, arrival_ns)
+        msg = self.accept(raw, arrival_ns, clock_ns)
         if msg is not None:
             self.admit(msg, arrival_ns)
 
-    def accept(self, raw: bytes, arrival_ns: int) -> Message | None:
+    def accept(self, raw: bytes, arrival_ns: int, clock_ns: int | None = None) -> Message | None:
         """Validates one raw packet; a rejected one is counted, logged and dropped.
 
         Also advances :attr:`peer_clock_ns`. Lockstep drivers accept packets as they
@@ -128,6 +139,9 @@ class Link:
         Args:
             raw: the packet's bytes.
             arrival_ns: local time of arrival [ns] (simulated time in lockstep).
+            clock_ns: the receiver's clock for the sanity window, if it differs from
+                ``arrival_ns`` (real time: the wall clock since the start, which a
+                loop running late does not fall behind).
 
         Returns:
             The valid message, or None.
@@ -135,31 +149,44 @@ class Link:
         self.stats.received += 1
         try:
             msg = self.codec.decode(raw)
+            sanity = self.sanity
+            if sanity is not None:
+                sanity.check(msg, arrival_ns if clock_ns is None else clock_ns)
             if self._check is not None:
                 self._check(msg)
         except MessageError as exc:
-            self.stats.rejected += 1
-            self.stats.rejected_by_reason[exc.reason] = self.stats.rejected_by_reason.get(exc.reason, 0) + 1
-            self._event(arrival_ns, "rejected", -1, float("nan"), float("nan"), float("nan"), str(exc))
+            self._reject(arrival_ns, exc.reason, str(exc))  # str(exc) starts with the reason
             return None
+        except Exception as exc:  # a bug must not let a packet crash the station
+            self._reject(arrival_ns, "error", f"error: {type(exc).__name__}: {str(exc)[:80]}")
+            return None
+        if sanity is not None:
+            sanity.commit(msg)
         stamp_ns = round(msg.t * 1e9)
         if stamp_ns > self.peer_clock_ns:
             self.peer_clock_ns = stamp_ns
         return msg
 
+    def _reject(self, now_ns: int, reason: str, text: str) -> None:
+        st = self.stats
+        st.rejected += 1
+        st.rejected_by_reason[reason] = st.rejected_by_reason.get(reason, 0) + 1
+        self._event(now_ns, "rejected", -1, float("nan"), float("nan"), float("nan"), text)
+
     def admit(self, msg: Message, arrival_ns: int) -> None:
         """Duplicate check, loss model and delay model for one valid message."""
         seq = msg.seq
-        if seq in self._seen or seq <= self._seen_max - 100_000:
+        if seq in self._seen or seq <= self._seen_floor:
             self.stats.duplicate += 1
             self._event(arrival_ns, "duplicate", seq, msg.t, float("nan"), float("nan"))
             return
         self._seen.add(seq)
         if seq > self._seen_max:
             self._seen_max = seq
-            if len(self._seen) > 200_000:
-                floor = seq - 100_000
+            if len(self._seen) > self._seen_cap:
+                floor = seq - self._seen_cap // 2
                 self._seen = {s for s in self._seen if s > floor}
+                self._seen_floor = floor
         if self.loss.lost(seq):
             self.stats.dropped += 1
             self._event(arrival_ns, "dropped", seq, msg.t, float("nan"), float("nan"))

@@ -20,15 +20,21 @@ Keys of each kind (defaults in brackets):
   ``loss_bad`` [1.0] (in [0, 1]). The stationary probabilities are
   ``pi_bad = p_gb / (p_gb + p_bg)`` and ``pi_good = 1 - pi_bad``; the loss rate is
   ``pi_good loss_good + pi_bad loss_bad``, and with the defaults a loss burst lasts
-  ``1 / p_bg`` packets on average. The chain starts from its stationary distribution.
+  ``1 / p_bg`` packets on average. The chain starts from its stationary distribution,
+  and starts afresh from it every :data:`_EPOCH` blocks (see below).
 
 Determinism: ``lost(seq)`` is a pure function of the seed and ``seq``, whatever the
 order or number of earlier calls. Bernoulli draws come in counter-based blocks of
 :data:`teleop.channel.delay._BLOCK` packets, block ``b`` from
 ``np.random.default_rng([seed, salt, b])``. The Gilbert-Elliott chain is generated
-in ``seq`` order, one block at a time from ``default_rng([seed, salt, b])`` and the
-state it starts in; the state at every block boundary is kept (one byte per block),
-so a block dropped from the cache is regenerated identically. Inside a block the
+in ``seq`` order within an *epoch* of :data:`_EPOCH` blocks (262144 packets, 4.4 min
+at 1 kHz), one block at a time from ``default_rng([seed, salt, b])`` and the state it
+starts in; each epoch ``e`` starts from the stationary distribution
+(``default_rng([seed, start_salt, e])``), so deciding any ``seq`` costs at most one
+epoch's blocks, whatever its value (a hostile sequence number cannot make the
+receiver generate every block before it). The chain is exact inside an epoch and
+restarts, stationary, at its boundary. The state at every block boundary is kept
+(one byte per block), so a block dropped from the cache is regenerated identically. Inside a block the
 chain is drawn as alternating runs of geometric length (the sojourn times of the
 chain), which is exact by the geometric distribution's lack of memory.
 """
@@ -62,6 +68,9 @@ __all__ = [
 _SALT_BERNOULLI = 0x4245524E  # "BERN"
 _SALT_GILBERT = 0x47494C42  # "GILB"
 _SALT_GILBERT_START = 0x47535452  # "GSTR"
+
+#: Blocks of one Gilbert-Elliott epoch (the chain restarts, stationary, at each).
+_EPOCH = 256
 
 
 class LossModel(ABC):
@@ -177,9 +186,8 @@ class GilbertElliottLoss(LossModel):
         self._loss_good = _number(loss_good, f"{key}.loss_good", lo=0.0, hi=1.0, hi_open=True)
         self._loss_bad = _number(loss_bad, f"{key}.loss_bad", lo=0.0, hi=1.0)
         self._pi_bad = self._p_gb / (self._p_gb + self._p_bg)
-        start = np.random.default_rng([self._seed, _SALT_GILBERT_START]).random()
-        #: chain state (1 = bad) of the first packet of each block generated so far
-        self._starts = bytearray([int(start < self._pi_bad)])
+        #: per epoch: chain state (1 = bad) of the first packet of each block generated so far
+        self._starts: dict[int, bytearray] = {}
         self._blocks: dict[int, list[bool]] = {}
         self._b: int | None = None
         self._cur: list[bool] = []
@@ -195,25 +203,32 @@ class GilbertElliottLoss(LossModel):
             raise ValueError(f"seq must be >= 0, got {seq}")
         block = self._blocks.pop(b, None)  # re-inserted last: least recently used first
         if block is None:
-            # The chain is generated in order: first the blocks before b not yet seen.
-            while len(self._starts) <= b:
-                self._generate(len(self._starts) - 1)
-            block = self._generate(b)
+            # The chain is generated in order within the epoch: first the blocks before b.
+            e, j = divmod(b, _EPOCH)
+            starts = self._starts.get(e)
+            if starts is None:
+                start = np.random.default_rng([self._seed, _SALT_GILBERT_START, e]).random()
+                starts = self._starts[e] = bytearray([int(start < self._pi_bad)])
+            while len(starts) <= j:
+                self._generate(e * _EPOCH + len(starts) - 1, starts)
+            block = self._generate(b, starts)
         if len(self._blocks) >= _KEEP_BLOCKS:
             del self._blocks[next(iter(self._blocks))]
         self._blocks[b] = block
         self._b = b
         self._cur = block
 
-    def _generate(self, b: int) -> list[bool]:
-        """Loss flags of block ``b``; records the start state of block ``b + 1``."""
+    def _generate(self, b: int, starts: bytearray) -> list[bool]:
+        """Loss flags of block ``b``; records the start state of block ``b + 1`` in its
+        epoch's ``starts``."""
         n = _BLOCK + 1  # states of the block's packets and of the next block's first
         rng = np.random.default_rng([self._seed, _SALT_GILBERT, b])
         pairs = n // 2 + 1  # every run lasts >= 1 packet, so this many pairs cover n
         good = rng.geometric(self._p_gb, pairs) if self._p_gb > 0.0 else np.full(pairs, n)
         bad = rng.geometric(self._p_bg, pairs)
         u = rng.random(_BLOCK)
-        first = self._starts[b]
+        j = b % _EPOCH
+        first = starts[j]
         runs = np.empty(2 * pairs, dtype=np.int64)
         runs[0::2], runs[1::2] = (bad, good) if first else (good, bad)
         np.minimum(runs, n, out=runs)
@@ -224,8 +239,8 @@ class GilbertElliottLoss(LossModel):
         states = np.zeros(m, dtype=bool)
         states[(0 if first else 1) :: 2] = True
         is_bad = np.repeat(states, lengths)
-        if len(self._starts) == b + 1:
-            self._starts.append(int(is_bad[_BLOCK]))
+        if len(starts) == j + 1:
+            starts.append(int(is_bad[_BLOCK]))
         p_loss = np.where(is_bad[:_BLOCK], self._loss_bad, self._loss_good)
         return (u < p_loss).tolist()
 

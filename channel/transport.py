@@ -20,6 +20,7 @@ from collections import deque
 from pathlib import Path
 from typing import Any
 
+from teleop.channel.run_identity import HelloState
 from teleop.common.errors import ConfigError, TeleopError
 from teleop.common.scenario.config import TransportConfig
 from teleop.common.wire.messages import decode_control, encode_control
@@ -150,6 +151,8 @@ class ZenohTransport(Transport):
             self.session.close()
             raise
         self.peer_done = False
+        self.hellos_ignored = 0
+        self.run_id: int | None = None
         self._closed = False
         self._buf: list[bytes] = []
 
@@ -162,48 +165,48 @@ class ZenohTransport(Transport):
     def __repr__(self) -> str:
         return f"ZenohTransport({self.role}, out={self.keys.outgoing(self.role)!r})"
 
-    def handshake(self, fingerprint: str, timeout_s: float) -> None:
-        """Waits until the peer is subscribed and runs the same scenario.
+    def handshake(self, fingerprint: str, timeout_s: float) -> int:
+        """Waits until the peer is subscribed and runs the same scenario; agrees the run id.
 
-        Each side repeats ``hello`` (with whether it has heard the peer) until it has
-        heard a peer that has heard it; both then know the other's subscriptions exist.
+        Each side repeats ``hello`` (its nonce and the peer nonce it has heard, see
+        :mod:`teleop.channel.run_identity`) until it has heard a peer that has heard
+        it; both then know the other's subscriptions exist. A ``hello`` with another
+        fingerprint or nonce is logged and ignored: the station keeps waiting.
+
+        Returns:
+            The run id every state packet of this run carries.
 
         Raises:
-            HandshakeError: no peer within ``timeout_s``, or a different scenario.
+            HandshakeError: no matching peer within ``timeout_s``.
         """
-        heard = False
-        peer_heard_us = False
+        state = HelloState(self.role, fingerprint)
         deadline = time.monotonic() + timeout_s
         next_hello = 0.0
         while True:
             now = time.monotonic()
             if now >= next_hello:
-                self._ctl_pub.put(encode_control(CTL_HELLO, self.role, heard=heard, fingerprint=fingerprint))
+                self._ctl_pub.put(encode_control(CTL_HELLO, self.role, **state.hello_fields()))
                 next_hello = now + 0.02
-            if heard and peer_heard_us:
-                return
+            if state.done:
+                self.hellos_ignored = state.ignored
+                self.run_id = state.run_id
+                return self.run_id
             if now > deadline:
+                extra = f" ({state.ignored} non-matching hellos ignored)" if state.ignored else ""
                 raise HandshakeError(f"{self.role}: no {peer_of(self.role)} answered within {timeout_s:g} s "
-                                     f"on {self.keys.ctl_in(self.role)!r}")
+                                     f"on {self.keys.ctl_in(self.role)!r}{extra}")
             sample = self._ctl_sub.try_recv()
             if sample is None:
                 time.sleep(0.001)
                 continue
             msg = decode_control(sample.payload.to_bytes())
-            if msg is None or msg.get("role") != peer_of(self.role):
+            if msg is None or msg.get("role") != peer_of(self.role) or msg["type"] != CTL_HELLO:
                 continue
-            if msg["type"] == CTL_HELLO:
-                if msg.get("fingerprint") != fingerprint:
-                    raise HandshakeError(
-                        f"{self.role}: the {peer_of(self.role)} runs a different scenario "
-                        f"(fingerprint {msg.get('fingerprint')!r} != {fingerprint!r})")
-                if not heard:
-                    heard = True
-                    next_hello = 0.0  # answer at once
-                if msg.get("heard"):
-                    if not peer_heard_us:
-                        peer_heard_us = True
-                        self._ctl_pub.put(encode_control(CTL_HELLO, self.role, heard=True, fingerprint=fingerprint))
+            was_heard = state.peer_heard_us
+            if state.on_hello(msg):
+                next_hello = 0.0  # answer at once
+            elif state.peer_heard_us and not was_heard:
+                self._ctl_pub.put(encode_control(CTL_HELLO, self.role, **state.hello_fields()))
 
     def send(self, data: bytes) -> None:
         self._pub.put(data)
@@ -219,7 +222,8 @@ class ZenohTransport(Transport):
     def _poll_ctl(self) -> None:
         while (sample := self._ctl_sub.try_recv()) is not None:
             msg = decode_control(sample.payload.to_bytes())
-            if msg is not None and msg.get("type") == CTL_BYE and msg.get("role") == peer_of(self.role):
+            if msg is not None and msg.get("type") == CTL_BYE and msg.get("role") == peer_of(self.role) \
+                    and msg.get("run") == self.run_id:  # a bye of this run only
                 self.peer_done = True
 
     def wait(self, timeout_s: float) -> bool:
@@ -241,7 +245,7 @@ class ZenohTransport(Transport):
     def bye(self) -> None:
         """Tells the peer this station ended in order."""
         try:
-            self._ctl_pub.put(encode_control(CTL_BYE, self.role))
+            self._ctl_pub.put(encode_control(CTL_BYE, self.role, run=self.run_id))
         except Exception:  # the session may already be going down
             log.debug("bye not sent", exc_info=True)
 

@@ -12,6 +12,7 @@ from teleop.channel.link import Link
 from teleop.channel.loss import make_loss_model
 from teleop.common.errors import MessageError
 from teleop.common.wire.messages import MessageCodec
+from teleop.common.wire.ports import SCHEMA_VERSION
 
 LIMITS = {"position": 1.0, "velocity": 5.0, "force": 100.0}
 
@@ -24,7 +25,7 @@ def codecs(dof: int = 2, extra: tuple[str, ...] = ()) -> tuple[MessageCodec, Mes
 
 
 def master_msg(seq: int = 0, t: float = 0.0, **over: object) -> dict:
-    msg = {"v": 1, "type": "master_state", "seq": seq, "step": seq, "t": t, "wall": 0,
+    msg = {"v": SCHEMA_VERSION, "type": "master_state", "run": 0, "seq": seq, "step": seq, "t": t, "wall": 0,
            "x_m": [0.1, 0.2], "v_m": [0.0, 0.0], "F_h": [1.0, 2.0], "F_ed": [0.0, 0.0]}
     msg.update(over)
     return msg
@@ -45,7 +46,12 @@ def test_round_trip() -> None:
     [
         (b"\xc1garbage", "decode"),
         (msgpack.packb([1, 2, 3]), "decode"),
-        (msgpack.packb(master_msg(v=2)), "version"),
+        (msgpack.packb(master_msg(v=1)), "version"),
+        (msgpack.packb(master_msg(v=True)), "version"),
+        (msgpack.packb(master_msg(run=12345)), "run"),
+        (msgpack.packb(master_msg(run=0.0)), "run"),
+        (msgpack.packb(master_msg(t=1e300)), "envelope"),
+        (msgpack.packb(master_msg(seq=2**64 - 1, step=2**64 - 1)), None),
         (msgpack.packb(master_msg(type="slave_state")), "type"),
         (msgpack.packb({k: v for k, v in master_msg().items() if k != "F_h"}), "fields"),
         (msgpack.packb(master_msg(extra=1.0)), "fields"),
@@ -64,6 +70,9 @@ def test_round_trip() -> None:
 )
 def test_each_bad_message_is_rejected(raw: bytes, reason: str) -> None:
     _, s = codecs()
+    if reason is None:  # well-formed: the codec takes it (the link's sanity check does not)
+        assert s.decode(raw).seq == 2**64 - 1
+        return
     with pytest.raises(MessageError) as info:
         s.decode(raw)
     assert info.value.reason == reason

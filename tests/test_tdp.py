@@ -393,7 +393,8 @@ def _packet(codec: MessageCodec, seq: int, e_in: float, e_out: float) -> bytes:
         data: dict[str, Any] = {"x_s": [0.0], "v_s": [0.0], "F_e": [0.0]}
     else:
         data = {"x_m": [0.0], "v_m": [0.0], "F_h": [0.0], "F_ed": [0.0]}
-    return codec.encode(seq=seq, step=seq, t=seq * 0.004, wall_ns=0,
+    period = 0.004 if codec.send_type == SLAVE_STATE else 0.001  # the sender's period
+    return codec.encode(seq=seq, step=seq, t=seq * period, wall_ns=0,
                         data={**data, "E_in": e_in, "E_out": e_out})
 
 

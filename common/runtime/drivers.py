@@ -184,8 +184,9 @@ def realtime_loop(node: StationNode, transport: Transport, *, spin_s: float = 8e
         # Arrivals are taken on the control grid (the step at which the loop sees
         # them), like deliveries: the schedule is then immune to the loop's jitter,
         # which shows up as lateness against the real time s0 instead.
+        now = s0 - start  # the sanity window follows the wall clock, even when late
         for raw in transport.drain():
-            link.ingest(raw, k * period)
+            link.ingest(raw, k * period, now)
         node.step(wall_ns=s0 - start)
         s1 = clock()
         miss = s1 > target + period

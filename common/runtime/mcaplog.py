@@ -602,6 +602,19 @@ def read_metadata(path: str | os.PathLike[str]) -> dict[str, dict[str, str]]:
     return out
 
 
+def _integers(values: list[Any]) -> np.ndarray:
+    """An integer column: int64, or uint64 when a value is above int64 (sequence numbers
+    are unsigned 64-bit), or object (Python ints) when neither holds every value."""
+    try:
+        return np.asarray(values, dtype=np.int64)
+    except OverflowError:
+        pass
+    try:
+        return np.asarray(values, dtype=np.uint64)
+    except OverflowError:
+        return np.asarray(values, dtype=object)
+
+
 def _column(values: list[Any], kind: str, topic: str, field: str, path: Any) -> np.ndarray:
     try:
         if kind in ("number", "array"):
@@ -610,13 +623,13 @@ def _column(values: list[Any], kind: str, topic: str, field: str, path: Any) -> 
                 column = column.reshape(0, 0)
             return column
         if kind == "integer":
-            return np.asarray(values, dtype=np.int64)
+            return _integers(values)
         if kind == "boolean":
             return np.asarray(values, dtype=bool)
         if kind == "string":
             return np.asarray(values, dtype=str)
         return np.asarray(values)
-    except (ValueError, TypeError) as exc:
+    except (ValueError, TypeError, OverflowError) as exc:
         raise McapLogError(path, f"topic {topic!r} field {field!r} cannot be stacked: {exc}") from None
 
 

@@ -13,7 +13,15 @@ step ``k`` at ``t = k dt``):
    scheme's extra fields (the state record logs the packet's ``seq``: send and
    receive stamps stay apart, in each station's own log);
 5. record state, the station's extra topics (e.g. an arm's joints and torques),
-   channel events, scheme internals and watchdog events.
+   channel events, scheme internals, watchdog and safety events.
+
+The safety envelope (:mod:`teleop.common.scenario.safety`) is enforced here whatever
+the station kind: the link's :class:`~teleop.channel.sanity.Sanity` rejects received
+states outside it; the slave clips its reference into the workspace, and *yields*
+when its contact force exceeds ``[slave] max_force`` or its speed the speed at which
+an impact on the wall would (it holds where it is with the hold damping, ignoring the
+live reference, until force and speed have fallen to half their limits); the master clamps the force it renders to ``[master] max_force``. Each
+yield, release and start of a clamp is logged on ``/safety``.
 
 Drivers (:mod:`teleop.common.runtime.drivers`) call :meth:`StationNode.step` in real time or
 in lockstep and feed the link with what the transport received.
@@ -30,6 +38,7 @@ import numpy as np
 from teleop.channel.delay import make_delay_model
 from teleop.channel.link import Link
 from teleop.channel.loss import make_loss_model
+from teleop.channel.sanity import Sanity
 from teleop.channel.schemes import make_scheme
 from teleop.channel.schemes.base import MasterView, SlaveReference
 from teleop.common.runtime.mcaplog import McapLog
@@ -37,6 +46,7 @@ from teleop.common.runtime.recorder import STATE_TOPICS, Recorder
 from teleop.common.runtime.registry import station_factory
 from teleop.common.runtime.watchdog import Watchdog
 from teleop.common.scenario.config import Scenario
+from teleop.common.scenario.safety import safety_limits
 from teleop.common.wire.messages import MessageCodec
 from teleop.common.wire.ports import MASTER_STATE, SLAVE_STATE, peer_of
 
@@ -63,11 +73,12 @@ class StationNode:
         memory: keep records in memory (for metrics).
         wall_clock: stamp packets with the wall clock (False in lockstep, so logs and
             packets are identical between runs).
+        run_id: the run id packets carry (:meth:`set_run_id` after the handshake).
     """
 
     def __init__(self, role: str, scenario: Scenario, *, send: Callable[[bytes], None],
                  schedule: str, log: McapLog | None = None, memory: bool = False,
-                 wall_clock: bool = False) -> None:
+                 wall_clock: bool = False, run_id: int = 0) -> None:
         self.role = role
         self.scenario = sc = scenario
         dof = sc.scenario.dof
@@ -86,11 +97,12 @@ class StationNode:
             self.port = self.scheme.slave_port(dof, self.dt)
             send_type, recv_type = SLAVE_STATE, MASTER_STATE
             send_extra, recv_extra = self.scheme.slave_fields, self.scheme.master_fields
-        lim = sc.limits
+        self.safety = safe = safety_limits(sc)
+        # The codec's position bound is loose: the sanity check names the workspace.
         self.codec = MessageCodec(dof=dof, send_type=send_type, recv_type=recv_type,
                                   send_extra=send_extra, recv_extra=recv_extra,
-                                  limits={"position": lim.position, "velocity": lim.velocity,
-                                          "force": lim.force})
+                                  limits={"position": 10.0 * safe.workspace, "velocity": safe.velocity,
+                                          "force": safe.force}, run_id=run_id)
         direction = f"{peer_of(role)}_to_{role}"
         dcfg = getattr(sc.channel, direction)
         delay = make_delay_model(dcfg.delay, seed=direction_seed(sc.scenario.seed, direction, "delay"),
@@ -106,11 +118,18 @@ class StationNode:
             topics.pop("/loop")
         extra = {k: v for k, v in self.station.extra_topics.items() if wall_clock or not k.startswith("/loop")}
         topics.update(extra)
+        topics["/safety"] = {"t": "number", "event": "string", "value": "number"}
         self._extra_topics = frozenset(extra)
         self._state_topic = own
         self.recorder = Recorder(log, memory, topics)
+        lead, lag = safe.lead_ns(sc), safe.lag_ns(sc)
+        peer_steps = int(round(sc.scenario.duration * 1e9)) // peer_cfg.period_ns
+        sanity = Sanity(position="x_s" if role == "master" else "x_m", peer_period_ns=peer_cfg.period_ns,
+                        peer_steps=peer_steps, lead_ns=lead, lag_ns=lag, workspace=safe.workspace,
+                        velocity=safe.velocity, dof=dof)
         self.link = Link(self.codec, delay, loss, schedule=schedule,  # type: ignore[arg-type]
-                         check=self.port.check, on_event=self._on_channel_event)
+                         check=self.port.check, on_event=self._on_channel_event, sanity=sanity,
+                         seen_cap=2 * (lead + lag) // peer_cfg.period_ns + 64)
         timeout = max(sc.watchdog.timeout_periods * peer_cfg.period_ns, 2 * self.period_ns + peer_cfg.period_ns)
         self.watchdog = Watchdog(int(timeout), sc.watchdog.fade_time, sc.watchdog.resume_time)
         self._send = send
@@ -120,11 +139,26 @@ class StationNode:
         self.k = 0
         self._hold: SlaveReference | None = None
         self._last_ref: SlaveReference | None = None
+        self._yield: SlaveReference | None = None
+        self._x_lim = safe.workspace / sc.impedance.kp  # reference bound, in master units
+        self._clamping = False
+        env = sc.slave.environment
+        #: the slave's safe speed: an impact at v on a wall of stiffness Ke peaks near
+        #: v sqrt(Ke Ms), so above v_safe = max_force / sqrt(Ke Ms) the slave yields too
+        self._v_safe = float("inf") if env.kind != "wall" or env.stiffness <= 0 else \
+            safe.slave_force / float(np.sqrt(env.stiffness * sc.impedance.Ms))
+        self.yields = 0
+        self.clamped_steps = 0
+        self.reference_clipped = 0
         if log is not None:
             log.add_metadata("station", self.metadata())
 
     def __repr__(self) -> str:
         return f"StationNode({self.role}, {self.station!r}, {self.scheme!r}, {self.link!r}, {self.watchdog!r})"
+
+    def set_run_id(self, run_id: int) -> None:
+        """Sets the run id agreed at the handshake (sent and required in every packet)."""
+        self.codec.run_id = run_id
 
     def metadata(self) -> dict[str, str]:
         sc = self.scenario
@@ -132,7 +166,8 @@ class StationNode:
         return {"role": self.role, "scheme": repr(self.scheme), "dof": str(sc.scenario.dof),
                 "station": repr(self.station), "link": repr(self.link),
                 "wall_x": str(env.position) if env.kind == "wall" else "",
-                "wall_axis": str(env.axis), "rate": str(1e9 / self.period_ns)}
+                "wall_axis": str(env.axis), "rate": str(1e9 / self.period_ns),
+                "safety": repr(self.safety), "sanity": repr(self.link.sanity)}
 
     def _on_channel_event(self, event: dict[str, Any]) -> None:
         self.recorder.write("/channel/rx", max(0, round(event["t"] * 1e9)), event)
@@ -178,18 +213,23 @@ class StationNode:
         if self.role == "master":
             view: MasterView = st.view()
             F = self.port.feedback(latest, fresh, view, self.dt)
-            st.step(t_ns * 1e-9, self.dt, F * g if g < 1.0 else F)
+            if g < 1.0:
+                F = F * g
+            F = self._clamp_rendered(F, t_ns)
+            st.step(t_ns * 1e-9, self.dt, F)
         else:
             sview = st.view()
             if latest is not None:
-                live = self.port.reference(latest, fresh, sview, self.dt)
+                live = self._clip_reference(self.port.reference(latest, fresh, sview, self.dt))
                 self._last_ref = live
             if g < 1.0 or latest is None:
                 ref = self._held_reference(g, sview)
             else:
                 self._hold = None
                 ref = live
-            st.step(t_ns * 1e-9, self.dt, ref, (1.0 - g) * self.scenario.watchdog.hold_damping)
+            damping = (1.0 - g) * self.scenario.watchdog.hold_damping
+            ref, damping = self._contact_reflex(ref, sview, damping, t_ns)
+            st.step(t_ns * 1e-9, self.dt, ref, damping)
         self.k += 1
         rec = st.record()
         rec["seq"] = self.seq  # the packet publish() sends now carries this state
@@ -202,6 +242,52 @@ class StationNode:
         if internals:
             self.recorder.write("/scheme", self.k * self.period_ns, {"t": rec["t"], **internals})
         self.publish()
+
+    def _safety_event(self, t_ns: int, event: str, value: float) -> None:
+        self.recorder.write("/safety", t_ns, {"t": t_ns * 1e-9, "event": event, "value": value})
+
+    def _clamp_rendered(self, F: np.ndarray, t_ns: int) -> np.ndarray:
+        """The master's rendered force, clamped to the device limit ``[master] max_force``."""
+        limit = self.safety.master_force
+        peak = max(abs(f) for f in F.tolist())
+        if peak <= limit:
+            self._clamping = False
+            return F
+        self.clamped_steps += 1
+        if not self._clamping:
+            self._clamping = True
+            self._safety_event(t_ns, "clamp", peak)
+        return np.clip(F, -limit, limit)
+
+    def _clip_reference(self, ref: SlaveReference) -> SlaveReference:
+        """The slave's reference with its position clipped into the workspace."""
+        lim = self._x_lim
+        if all(-lim <= x <= lim for x in ref.x_md.tolist()):
+            return ref
+        self.reference_clipped += 1
+        return SlaveReference(np.clip(ref.x_md, -lim, lim), ref.v_md, ref.F_hd, ref.F_edd)
+
+    def _contact_reflex(self, ref: SlaveReference, view: Any, damping: float,
+                        t_ns: int) -> tuple[SlaveReference, float]:
+        """Yields above the contact-force limit ``[slave] max_force``: holds where the
+        slave is (no feed-forward, hold damping) until the force has fallen to half the
+        limit, then follows the live reference again."""
+        peak = max(abs(f) for f in view.F_e.tolist())
+        limit = self.safety.slave_force
+        if self._yield is None:
+            if peak <= limit and max(abs(v) for v in view.v.tolist()) <= self._v_safe:
+                return ref, damping
+            kp = self.scenario.impedance.kp
+            x = np.asarray(view.x, dtype=float) / kp
+            zero = np.zeros_like(x)
+            self._yield = SlaveReference(x, zero, self.scenario.impedance.Km * x, zero)
+            self.yields += 1
+            self._safety_event(t_ns, "yield", peak)
+        elif peak <= 0.5 * limit and max(abs(v) for v in view.v.tolist()) <= 0.5 * self._v_safe:
+            self._yield = None
+            self._safety_event(t_ns, "release", peak)
+            return ref, damping
+        return self._yield, max(damping, self.scenario.watchdog.hold_damping)
 
     def _held_reference(self, g: float, view: Any) -> SlaveReference:
         """Blend of the held reference (standing still where the last one was) and the
@@ -226,3 +312,8 @@ class StationNode:
     def counters(self) -> dict[str, Any]:
         """Packets sent and the link's counters, watchdog trips."""
         return {"sent": self.sent, **self.link.stats.as_dict(), "watchdog_trips": self.watchdog.trips}
+
+    def safety_counters(self) -> dict[str, int]:
+        """What the safety envelope did: slave yields, clamped master steps, clipped references."""
+        return {"yields": self.yields, "clamped_steps": self.clamped_steps,
+                "reference_clipped": self.reference_clipped}

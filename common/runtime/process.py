@@ -84,8 +84,10 @@ def run_station(role: str, scenario: Scenario, out_dir: str | Path) -> dict[str,
                             lockstep=lockstep, base_dir=scenario.base_dir) as transport:
             transport_box.append(transport)
             t0 = time.perf_counter()
-            transport.handshake(fingerprint(scenario), scenario.transport.startup_timeout)
-            log.info("%s: peer found after %.3f s", role, time.perf_counter() - t0)
+            run_id = transport.handshake(fingerprint(scenario), scenario.transport.startup_timeout)
+            node.set_run_id(run_id)
+            mlog.add_metadata("run", {"run_id": f"{run_id:016x}", "hellos_ignored": str(transport.hellos_ignored)})
+            log.info("%s: peer found after %.3f s, run %016x", role, time.perf_counter() - t0, run_id)
             try:
                 if lockstep:
                     stats = lockstep_loop(node, transport, timeout_s=scenario.transport.lockstep_timeout)
@@ -93,8 +95,9 @@ def run_station(role: str, scenario: Scenario, out_dir: str | Path) -> dict[str,
                     stats = realtime_loop(node, transport)
             finally:
                 transport.bye()
-        report = {"role": role, "clock": scenario.scenario.clock, "loop": stats.as_dict(),
-                  "channel": node.counters(), "node": repr(node)}
+        report = {"role": role, "clock": scenario.scenario.clock, "run_id": f"{run_id:016x}",
+                  "hellos_ignored": transport.hellos_ignored, "loop": stats.as_dict(),
+                  "channel": node.counters(), "safety": node.safety_counters(), "node": repr(node)}
         (out / f"{role}.json").write_text(json.dumps(report, indent=2))
         return report
     finally:

@@ -28,6 +28,8 @@ file (each uses its part). Its tables and keys, with units and defaults (the def
                              # "ideal" | "arm" (MPSMC-driven 7-DoF arm in MuJoCo)
     rate = 1000              # control rate [Hz] (kind "arm": default 250)
     substep = 1e-4           # plant integration step [s], divides 1/rate ("arm": 5e-4)
+    max_force = 0.0          # haptic device limit: the rendered force is clamped to it [N]
+                             # (0: derived, 20 N here; teleop.common.scenario.safety)
     # [master.options]       # station-kind specific keys (teleop.common.stations.arm)
     [master.operator]        # operator: position regulator with grip impedance
     stiffness = 300.0        # K_h [N/m]
@@ -41,6 +43,7 @@ file (each uses its part). Its tables and keys, with units and defaults (the def
     kind = "ideal"
     rate = 250
     substep = 5e-5           # fine enough for Ke = 6e5 against Ms = 0.2 (275 Hz)
+    max_force = 0.0          # contact-force limit: above it the slave yields [N] (0: derived, 15 N)
     [slave.environment]
     kind = "wall"            # "wall" | "none"
     position = 0.1           # x_e [m]
@@ -58,10 +61,12 @@ file (each uses its part). Its tables and keys, with units and defaults (the def
     fade_time = 0.1          # master feedback fade to zero [s]
     resume_time = 0.05       # blend back once messages return [s]
 
-    [limits]                 # magnitude bounds of received message fields
-    position = 10.0          # [m]
-    velocity = 50.0          # [m/s]
-    force = 1e5              # [N]
+    [limits]                 # the safety envelope (teleop.common.scenario.safety); 0 = derived
+    workspace = 0.0          # half-width of the box around the start pose [m] (0.35)
+    velocity = 0.0           # speed limit of received states and jumps [m/s] (3.5)
+    force = 0.0              # bound of received forces [N] (10 x the larger max_force)
+    clock_skew = 0.25        # how far apart the stations' clocks may be [s]
+    max_latency = 1.0        # oldest packet accepted, behind the receiver's clock [s]
 
     [transport]
     key_prefix = "teleop/default"
@@ -187,6 +192,8 @@ class StationConfig:
     kind: str = "ideal"
     rate: int = field(default=1000, metadata={"lo": 1, "hi": 100000})
     substep: float = _f(1e-4, lo=0.0, lo_open=True, doc="plant integration step [s]")
+    max_force: float = _f(0.0, lo=0.0, hi=1e6,
+                          doc="master: rendered-force limit; slave: contact-force limit [N] (0: derived)")
     operator: OperatorConfig = field(default_factory=OperatorConfig)
     environment: EnvironmentConfig = field(default_factory=EnvironmentConfig)
     #: station-kind specific options (the ``arm`` kind reads its own keys here)
@@ -236,11 +243,13 @@ class WatchdogConfig:
 
 @dataclass(frozen=True)
 class LimitsConfig:
-    """``[limits]``: magnitude bounds a received message must respect."""
+    """``[limits]``: the safety envelope (0 = derived, see :mod:`teleop.common.scenario.safety`)."""
 
-    position: float = _f(10.0, lo=0.0, lo_open=True, doc="[m]")
-    velocity: float = _f(50.0, lo=0.0, lo_open=True, doc="[m/s]")
-    force: float = _f(1e5, lo=0.0, lo_open=True, doc="[N]")
+    workspace: float = _f(0.0, lo=0.0, hi=100.0, doc="half-width of the box around the start pose [m]")
+    velocity: float = _f(0.0, lo=0.0, hi=1000.0, doc="[m/s]")
+    force: float = _f(0.0, lo=0.0, hi=1e6, doc="[N]")
+    clock_skew: float = _f(0.25, lo=0.0, hi=60.0, doc="[s]")
+    max_latency: float = _f(1.0, lo=0.0, lo_open=True, hi=60.0, doc="[s]")
 
 
 @dataclass(frozen=True)

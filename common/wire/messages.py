@@ -2,10 +2,12 @@
 
 A received message is decoded and validated before anything uses it: schema version,
 message type, exact field set (envelope, payload and the scheme's extra fields),
-vector lengths, finite values and magnitude bounds from ``[limits]``. A message that
-fails raises :class:`~teleop.common.errors.MessageError` with a short ``reason``
-(``"decode"``, ``"version"``, ``"type"``, ``"fields"``, ``"shape"``, ``"non_finite"``,
-``"bound"``, ``"envelope"``); the caller counts and logs it and never applies it.
+run id, vector lengths, finite values and magnitude bounds (the position, velocity
+and force limits the node derives from ``[limits]``). A message that fails raises
+:class:`~teleop.common.errors.MessageError` with a short ``reason`` (``"decode"``,
+``"version"``, ``"type"``, ``"fields"``, ``"run"``, ``"envelope"``, ``"shape"``,
+``"non_finite"``, ``"bound"``); the caller counts and logs it and never applies it.
+Nothing else can escape :meth:`MessageCodec.decode`, whatever the bytes.
 """
 
 from __future__ import annotations
@@ -54,12 +56,14 @@ class MessageCodec:
         send_extra: scheme fields added to outgoing messages (scalars, energy bound).
         recv_extra: scheme fields required in incoming messages.
         limits: ``{"position": m, "velocity": m/s, "force": N}`` magnitude bounds.
+        run_id: the run id sent and required (u64; set :attr:`run_id` after the handshake).
     """
 
     def __init__(self, *, dof: int, send_type: str, recv_type: str,
                  send_extra: Sequence[str] = (), recv_extra: Sequence[str] = (),
-                 limits: Mapping[str, float]) -> None:
+                 limits: Mapping[str, float], run_id: int = 0) -> None:
         self.dof = dof
+        self.run_id = run_id
         self.send_type = send_type
         self.recv_type = recv_type
         self._send_fields = MESSAGE_FIELDS[send_type] + tuple(
@@ -85,7 +89,7 @@ class MessageCodec:
     def encode(self, *, seq: int, step: int, t: float, wall_ns: int,
                data: Mapping[str, Any]) -> bytes:
         """Packs one outgoing message; ``data`` holds exactly the send fields."""
-        msg: dict[str, Any] = {"v": SCHEMA_VERSION, "type": self.send_type, "seq": seq,
+        msg: dict[str, Any] = {"v": SCHEMA_VERSION, "type": self.send_type, "run": self.run_id, "seq": seq,
                                "step": step, "t": t, "wall": wall_ns}
         for f in self._send_fields:
             value = data[f.name]
@@ -98,26 +102,33 @@ class MessageCodec:
         Raises:
             MessageError: the message is malformed; its ``reason`` says how.
         """
+        if len(raw) > _MAX_PACKET:
+            raise MessageError("decode", f"{len(raw)} bytes > {_MAX_PACKET}")
         try:
             msg = msgpack.unpackb(raw, raw=False, strict_map_key=True)
         except Exception as exc:  # msgpack raises several unrelated types
-            raise MessageError("decode", f"not a msgpack message: {exc}") from None
+            raise MessageError("decode", f"not a msgpack message: {str(exc)[:80]}") from None
         if not isinstance(msg, dict):
             raise MessageError("decode", f"not a map but {type(msg).__name__}")
-        if msg.get("v") != SCHEMA_VERSION:
-            raise MessageError("version", f"schema version {msg.get('v')!r}, expected {SCHEMA_VERSION}")
+        v = msg.get("v")
+        if type(v) is not int or v != SCHEMA_VERSION:
+            raise MessageError("version", f"schema version {_short(v)}, expected {SCHEMA_VERSION}")
         if msg.get("type") != self.recv_type:
-            raise MessageError("type", f"type {msg.get('type')!r}, expected {self.recv_type!r}")
+            raise MessageError("type", f"type {_short(msg.get('type'))}, expected {self.recv_type!r}")
         names = msg.keys()
         if names != self._recv_names:
             missing = sorted(self._recv_names - names)
-            extra = sorted(set(names) - self._recv_names)
+            extra = sorted(_short(n) for n in set(names) - self._recv_names)[:5]
             raise MessageError("fields", f"missing {missing}, unexpected {extra}")
+        run = msg["run"]
+        if type(run) is not int or run != self.run_id:
+            raise MessageError("run", f"run id {_short(run)} is not this run's")
         seq, step, t, wall = msg["seq"], msg["step"], msg["t"], msg["wall"]
         if not (_is_int(seq) and seq >= 0 and _is_int(step) and step >= 0 and _is_int(wall)):
-            raise MessageError("envelope", f"seq/step/wall must be integers >= 0: {seq!r} {step!r} {wall!r}")
-        if not (isinstance(t, float) and math.isfinite(t)):
-            raise MessageError("envelope", f"stamp t must be a finite float: {t!r}")
+            raise MessageError("envelope", f"seq/step/wall must be integers >= 0: "
+                                           f"{_short(seq)} {_short(step)} {_short(wall)}")
+        if not (type(t) is float and -_MAX_STAMP <= t <= _MAX_STAMP):  # NaN fails too
+            raise MessageError("envelope", f"stamp t must be a float within ±{_MAX_STAMP:g} s: {_short(t)}")
         data: dict[str, Any] = {}
         dof = self.dof
         for f in self._recv_fields:
@@ -125,18 +136,18 @@ class MessageCodec:
             limit = self._limits[f.bound]
             if f.kind == "vector":
                 if type(value) is not list or len(value) != dof:
-                    raise MessageError("shape", f"{f.name} must be {dof} numbers, got {value!r}")
+                    raise MessageError("shape", f"{f.name} must be {dof} numbers, got {_short(value)}")
                 for x in value:
                     tx = type(x)
                     if tx is not float and tx is not int:
-                        raise MessageError("shape", f"{f.name} has a non-number: {value!r}")
+                        raise MessageError("shape", f"{f.name} has a non-number: {_short(value)}")
                     if not -limit <= x <= limit:  # NaN fails the comparison too
                         _bad_value(f, x, limit)
                 data[f.name] = np.array(value, dtype=float)
             else:
                 tx = type(value)
                 if tx is not float and tx is not int:
-                    raise MessageError("shape", f"{f.name} must be a number, got {value!r}")
+                    raise MessageError("shape", f"{f.name} must be a number, got {_short(value)}")
                 if not -limit <= value <= limit:
                     _bad_value(f, value, limit)
                 data[f.name] = float(value)
@@ -151,7 +162,20 @@ def _bad_value(f: Field, x: float, limit: float) -> None:
 
 
 def _is_int(x: Any) -> bool:
-    return isinstance(x, int) and not isinstance(x, bool)
+    return type(x) is int
+
+
+def _short(x: Any) -> str:
+    """``repr`` cut to 40 characters (a hostile packet's values go into the log)."""
+    r = repr(x)
+    return r if len(r) <= 40 else r[:37] + "..."
+
+
+#: Largest stamp accepted by the codec [s] (31 years: ns stamps stay well inside int64).
+_MAX_STAMP = 1e9
+
+#: Longest packet decoded [bytes] (a state message of dof 3 with scheme fields is < 300).
+_MAX_PACKET = 4096
 
 
 def encode_control(kind: str, role: str, **extra: Any) -> bytes:

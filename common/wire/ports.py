@@ -31,7 +31,7 @@ __all__ = [
 ]
 
 #: Version of the message schema; a message of another version is rejected.
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 
 #: Message type names.
 MASTER_STATE = "master_state"
@@ -39,10 +39,11 @@ SLAVE_STATE = "slave_state"
 CTL_HELLO = "hello"
 CTL_BYE = "bye"
 
-#: Envelope fields every message carries: schema version, type, sequence number
-#: (0, 1, 2, ... per sender), control step, stamp (sender's time of the state [s],
-#: simulated or since the run start) and the sender's wall clock at send [ns].
-ENVELOPE = ("v", "type", "seq", "step", "t", "wall")
+#: Envelope fields every message carries: schema version, type, run id (the u64 agreed
+#: at the handshake, :mod:`teleop.channel.run_identity`), sequence number (0, 1, 2, ...
+#: per sender, unsigned 64-bit on the wire), control step, stamp (sender's time of the
+#: state [s], simulated or since the run start) and the sender's wall clock at send [ns].
+ENVELOPE = ("v", "type", "run", "seq", "step", "t", "wall")
 
 
 @dataclass(frozen=True)
