@@ -49,6 +49,9 @@ from teleop.common.wire.messages import Message, MessageCodec
 
 __all__ = ["Link", "LinkStats"]
 
+#: Most rejections logged per reason and second (the rest are only counted).
+REJECT_LOG_PER_S = 200
+
 #: Callback receiving one channel event (logged on ``/channel/rx``).
 EventSink = Callable[[dict[str, Any]], None]
 
@@ -65,10 +68,13 @@ class LinkStats:
     superseded: int = 0
     overtaken: int = 0
     rejected_by_reason: dict[str, int] = field(default_factory=dict)
+    #: rejections and duplicates counted but not logged (over :data:`REJECT_LOG_PER_S`)
+    unlogged: int = 0
 
     def as_dict(self) -> dict[str, Any]:
         return {
-            "received": self.received, "rejected": self.rejected, "duplicate": self.duplicate,
+            "received": self.received, "rejected": self.rejected, "unlogged": self.unlogged,
+            "duplicate": self.duplicate,
             "dropped": self.dropped, "delivered": self.delivered, "superseded": self.superseded,
             "overtaken": self.overtaken, "rejected_by_reason": dict(self.rejected_by_reason),
         }
@@ -105,6 +111,7 @@ class Link:
         self._seen: set[int] = set()
         self._seen_cap = max(16, seen_cap)
         self._seen_floor = -1
+        self._reject_log: dict[str, list[int]] = {}
         self.latest: Message | None = None
         self.latest_delivery_ns: int | None = None
         #: highest stamp [ns] of any valid packet received (lost ones included):
@@ -171,14 +178,38 @@ class Link:
         st = self.stats
         st.rejected += 1
         st.rejected_by_reason[reason] = st.rejected_by_reason.get(reason, 0) + 1
-        self._event(now_ns, "rejected", -1, float("nan"), float("nan"), float("nan"), text)
+        log, skipped = self._may_log(now_ns, reason)
+        if log:
+            if skipped:
+                text = f"{text} (+{skipped} of this reason not logged)"
+            self._event(now_ns, "rejected", -1, float("nan"), float("nan"), float("nan"), text)
+
+    def _may_log(self, now_ns: int, what: str) -> tuple[bool, int]:
+        """Whether to log one more ``what`` event (rejection reason or ``duplicate``):
+        at most :data:`REJECT_LOG_PER_S` per second (a flood must not flood the log
+        too); the rest are counted in :attr:`LinkStats.unlogged`, and the next logged
+        event says how many went unlogged (returned)."""
+        second = now_ns // 1_000_000_000
+        window = self._reject_log.get(what)
+        if window is None or window[0] != second:
+            window = self._reject_log[what] = [second, 0, window[2] if window else 0]
+        if window[1] >= REJECT_LOG_PER_S:
+            window[2] += 1
+            self.stats.unlogged += 1
+            return False, 0
+        window[1] += 1
+        skipped, window[2] = window[2], 0
+        return True, skipped
 
     def admit(self, msg: Message, arrival_ns: int) -> None:
         """Duplicate check, loss model and delay model for one valid message."""
         seq = msg.seq
         if seq in self._seen or seq <= self._seen_floor:
             self.stats.duplicate += 1
-            self._event(arrival_ns, "duplicate", seq, msg.t, float("nan"), float("nan"))
+            log, skipped = self._may_log(arrival_ns, "duplicate")
+            if log:
+                self._event(arrival_ns, "duplicate", seq, msg.t, float("nan"), float("nan"),
+                            f"+{skipped} duplicates not logged" if skipped else "")
             return
         self._seen.add(seq)
         if seq > self._seen_max:

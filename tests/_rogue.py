@@ -154,12 +154,26 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=1)
     args = p.parse_args()
 
+    import socket
+
     import zenoh
 
+    deadline = time.monotonic() + 60.0
+    while time.monotonic() < deadline:  # the master listens once it has started
+        try:
+            socket.create_connection(("127.0.0.1", args.port), timeout=0.2).close()
+            break
+        except OSError:
+            time.sleep(0.05)
     conf = zenoh.Config()
     conf.insert_json5("mode", '"peer"')
     conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("listen/endpoints", "[]")
+    # It listens too: Zenoh's gossip then has the slave (which only connects) connect to
+    # it, as to any peer of the mesh, so it hears and reaches both stations.
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        own = probe.getsockname()[1]
+    conf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{own}"]))
     conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{args.port}"]))
     rng = random.Random(args.seed)
     limits = json.loads(args.limits)
@@ -196,11 +210,15 @@ def main() -> None:
         if not (seen["master"] and seen["slave"]):
             print(json.dumps({"error": "no genuine traffic seen"}))
             return
+        b0 = time.monotonic()
+        built = {cls: {role: _build(cls, role, args.per_class, rng, seen, previous, limits, period)
+                       for role in keys} for cls in CLASSES if cls != "forged"}
+        report["build_s"] = time.monotonic() - b0
         t0 = time.monotonic()
         for cls in CLASSES:
             sniff()
-            batch = {role: _build(cls, role, args.per_class, rng, seen, previous, limits, period)
-                     for role in keys}
+            batch = built.get(cls) or {role: _build(cls, role, args.per_class, rng, seen, previous, limits,
+                                                    period) for role in keys}
             start = time.monotonic() - t0
             for i in range(args.per_class):
                 for role in keys:

@@ -68,7 +68,7 @@ def test_rogue_process_cannot_crash_lock_out_or_steer_a_real_run(tmp_path: Path)
     assert "error" not in report, (report, r_err)
     windows = report["windows"]
     assert set(windows) == {"random", "malformed", "replay_same", "replay_previous", "future", "stamps", "forged"}
-    assert windows["forged"][1] < 9.0, f"the attack outlasted the run: {windows}"
+    assert windows["forged"][1] < 9.0, f"the attack outlasted the run: {report}"
     for role in ("master", "slave"):
         assert is_complete(out / f"{role}.mcap"), role
     rep = {role: json.loads((out / f"{role}.json").read_text()) for role in ("master", "slave")}
