@@ -37,7 +37,7 @@ from teleop.demo import free_port, loopback_overrides, run_pair  # noqa: E402
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--per-class", type=int, default=100_000)
-    p.add_argument("--duration", type=float, default=30.0, help="run length [s] (the attack must fit)")
+    p.add_argument("--duration", type=float, default=90.0, help="run length [s] (the attack must fit)")
     p.add_argument("--out", default=None)
     args = p.parse_args()
     from test_rogue import previous_run_packets  # the same previous run as the test

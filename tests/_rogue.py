@@ -217,16 +217,18 @@ def main() -> None:
         t0 = time.monotonic()
         for cls in CLASSES:
             sniff()
-            batch = built.get(cls) or {role: _build(cls, role, args.per_class, rng, seen, previous, limits,
-                                                    period) for role in keys}
+            chunk = 2000  # forged states are built from the latest capture, chunk by chunk
+            batch = built.get(cls) or {role: _build(cls, role, chunk, rng, seen, previous, limits, period)
+                                       for role in keys}
             start = time.monotonic() - t0
             for i in range(args.per_class):
+                j = i % chunk if cls == "forged" else i
                 for role in keys:
-                    pubs[role].put(batch[role][i])
-                if i % 2000 == 1999:
+                    pubs[role].put(batch[role][j])
+                if i % chunk == chunk - 1:
                     sniff()  # keep the capture (and the forged states) current
                     if cls == "forged":
-                        batch = {role: _build(cls, role, args.per_class, rng, seen, previous, limits, period)
+                        batch = {role: _build(cls, role, chunk, rng, seen, previous, limits, period)
                                  for role in keys}
             report["sent"][cls] = {role: args.per_class for role in keys}
             report["windows"][cls] = [start, time.monotonic() - t0]

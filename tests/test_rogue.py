@@ -102,3 +102,30 @@ def test_rogue_process_cannot_crash_lock_out_or_steer_a_real_run(tmp_path: Path)
         assert t[0] < 1.0 and t[-1] > 9.5, (role, t[0], t[-1])
         gap = float(np.diff(t).max())
         assert gap < 0.5, f"{role}: deliveries paused for {gap:.3f} s"
+
+
+def test_a_stranger_with_another_scenario_is_ignored_and_the_right_peer_found(tmp_path: Path) -> None:
+    """A ``hello`` with another fingerprint no longer aborts the master: the stranger
+    gives up after its own start-up timeout, and the right slave then runs with it."""
+    ov = [*loopback_overrides(free_port(), f"teleop/stranger-{uuid.uuid4().hex[:6]}"),
+          "scenario.duration=1.0", 'scenario.clock="lockstep"']
+
+    def spawn(role: str, extra: list[str], out: Path) -> subprocess.Popen:
+        args = [sys.executable, "-m", "teleop", role, "--out", str(out)]
+        for o in ov + extra:
+            args += ["--set", o]
+        return subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+    master = spawn("master", [], tmp_path / "run")
+    stranger = spawn("slave", ["scenario.seed=99", "transport.startup_timeout=3.0"], tmp_path / "stranger")
+    _, err = stranger.communicate(timeout=60)
+    assert stranger.returncode == 1 and "non-matching hellos ignored" in err, err
+    assert master.poll() is None, "the master must still be waiting"
+    slave = spawn("slave", [], tmp_path / "run")
+    s_out, s_err = slave.communicate(timeout=60)
+    m_out, m_err = master.communicate(timeout=60)
+    assert master.returncode == 0 and slave.returncode == 0, m_err + s_err
+    assert "ignored a hello" in m_err
+    reports = [json.loads((tmp_path / "run" / f"{r}.json").read_text()) for r in ("master", "slave")]
+    assert reports[0]["run_id"] == reports[1]["run_id"]
+    assert reports[0]["hellos_ignored"] > 0 and reports[1]["hellos_ignored"] == 0
