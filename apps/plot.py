@@ -101,9 +101,13 @@ class StationLog:
         return self.metadata.get("station", {})
 
     def times(self, topic: str) -> np.ndarray:
-        """Times [s] of a topic's messages: its ``t`` field, else the log time. Shape (N,)."""
+        """Times [s] of a topic's messages: its ``t`` field, else the log time less the
+        log's time origin (real-time logs have absolute log times). Shape (N,)."""
         cols = self.topics[topic]
-        return cols["t"] if "t" in cols else cols["log_time"]
+        if "t" in cols:
+            return cols["t"]
+        origin = int(self.metadata.get("clock", {}).get("log_time_origin_ns", "0") or 0)
+        return cols["log_time"] - origin * 1e-9
 
 
 def load_log(path: str | Path) -> StationLog:

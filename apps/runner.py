@@ -16,6 +16,7 @@ from typing import Any
 
 import teleop.master  # noqa: F401  (registers the master station factory)
 import teleop.slave  # noqa: F401  (registers the slave station factory)
+from teleop.channel.clock_sync import simulated_time_base
 from teleop.channel.transport import LoopbackPair
 from teleop.common.runtime.drivers import LockstepInbox, n_steps
 from teleop.common.runtime.mcaplog import McapLog
@@ -53,7 +54,9 @@ def run_inprocess(scenario: Scenario, *, log_dir: str | Path | None = None,
         Path(log_dir).mkdir(parents=True, exist_ok=True)
         for role in logs:
             logs[role] = McapLog(Path(log_dir) / f"{role}.mcap", chunk_size=scenario.log.chunk_size,
-                                 flush_interval_s=None, metadata=log_metadata(scenario))
+                                 flush_interval_s=None,
+                                 metadata={**log_metadata(scenario),
+                                           "clock": simulated_time_base(role).metadata(realtime=False)})
     try:
         master = StationNode("master", scenario, send=pair.master.send, schedule="stamp",
                              log=logs["master"], memory=memory)

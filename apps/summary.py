@@ -32,6 +32,18 @@ def delay_stats(rx: dict[str, np.ndarray]) -> dict[str, Any]:
     return out
 
 
+def _time_base(reports: dict[str, Any]) -> dict[str, Any]:
+    """The run's common time base: the slave's clock offset to the master's and its
+    uncertainty (the bound of the best ping-pong), and the common start instant."""
+    tb = reports["slave"].get("time_base")
+    if not tb:
+        return {}
+    return {"offset_s": tb["offset_ns"] * 1e-9, "uncertainty_s": tb["uncertainty_ns"] * 1e-9,
+            "rtt_s": tb["rtt_ns"] * 1e-9, "exchanges": tb["exchanges"],
+            "start_unix_ns": tb["start_ns"], "offset": "slave clock - master clock",
+            "log_time": "Unix epoch ns" if reports["slave"].get("clock") == "realtime" else "run time"}
+
+
 def summarize_run(scenario: Scenario, out_dir: str | Path) -> dict[str, Any]:
     """Builds (and writes) ``out_dir/summary.json`` from master/slave logs and reports."""
     out = Path(out_dir)
@@ -47,6 +59,7 @@ def summarize_run(scenario: Scenario, out_dir: str | Path) -> dict[str, Any]:
         "steps": {role: reports[role]["loop"]["steps"] for role in reports},
         "deadline_misses": {role: reports[role]["loop"]["deadline_misses"] for role in reports},
         "loop": {role: reports[role]["loop"] for role in reports},
+        "time_base": _time_base(reports),
         "packets": {
             "master_to_slave": {"sent": reports["master"]["channel"]["sent"],
                                 **{k: reports["slave"]["channel"][k] for k in

@@ -17,8 +17,11 @@ the transport goes through, in order:
    delay.
 
 Each event logged on ``/channel/rx`` carries the injected delay, the measured one
-(delivery time minus the sender's stamp) and, for deliveries, the *lateness*: delivery
-time minus scheduled time (the receiver's polling granularity plus loop jitter).
+(delivery time minus the sender's stamp; in real time, minus the packet's send instant
+on the common clock of :mod:`teleop.channel.clock_sync`, so it is the injected delay
+plus the transport and the receiver's step granularity) and, for deliveries, the
+*lateness*: delivery time minus scheduled time (the receiver's step granularity plus
+loop jitter).
 
 Delivery policy (:meth:`Link.deliver`): at time ``now`` every packet due is taken;
 the one with the highest sequence number is delivered if it is newer than the last
@@ -101,6 +104,10 @@ class Link:
         self.peer_clock_ns = -1
         self.peer_done = False
         self.stats = LinkStats()
+        #: real time only: the run's start on the common clock [Unix ns], so the
+        #: measured delay runs from the packet's send instant (its ``wall`` stamp, on
+        #: the same clock, see :mod:`teleop.channel.clock_sync`); None: from its stamp ``t``
+        self.wall_origin_ns: int | None = None
 
     def __repr__(self) -> str:
         return f"Link(schedule={self.schedule!r}, delay={self.delay!r}, loss={self.loss!r})"
@@ -201,7 +208,10 @@ class Link:
         self.latest_delivery_ns = now_ns
         self.stats.delivered += 1
         at = now_ns if wall_ns is None else wall_ns
-        self._event(now_ns, "delivered", seq, msg.t, d, at * 1e-9 - msg.t, lateness=(at - due) * 1e-9)
+        sent = msg.t
+        if wall_ns is not None and self.wall_origin_ns is not None and msg.wall_ns > 0:
+            sent = (msg.wall_ns - self.wall_origin_ns) * 1e-9
+        self._event(now_ns, "delivered", seq, msg.t, d, at * 1e-9 - sent, lateness=(at - due) * 1e-9)
         return msg
 
     @property

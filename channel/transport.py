@@ -20,6 +20,7 @@ from collections import deque
 from pathlib import Path
 from typing import Any
 
+from teleop.channel.clock_sync import TimeBase, synchronise
 from teleop.common.errors import ConfigError, TeleopError
 from teleop.common.scenario.config import TransportConfig
 from teleop.common.wire.messages import decode_control, encode_control
@@ -204,6 +205,15 @@ class ZenohTransport(Transport):
                     if not peer_heard_us:
                         peer_heard_us = True
                         self._ctl_pub.put(encode_control(CTL_HELLO, self.role, heard=True, fingerprint=fingerprint))
+
+    def synchronise_clocks(self, *, lead_s: float, timeout_s: float) -> TimeBase:
+        """After :meth:`handshake`: the clock offset and the common start instant, over
+        the control keys (:func:`teleop.channel.clock_sync.synchronise`)."""
+        def recv() -> bytes | None:
+            sample = self._ctl_sub.try_recv()
+            return None if sample is None else sample.payload.to_bytes()
+
+        return synchronise(self.role, self._ctl_pub.put, recv, lead_s=lead_s, timeout_s=timeout_s)
 
     def send(self, data: bytes) -> None:
         self._pub.put(data)

@@ -14,3 +14,34 @@ SHORT_PRESS = ["scenario.duration=5.0", "master.operator.start_delay=0.2",
 def make_scenario(*overrides: str, path: str | None = None) -> Scenario:
     """A validated scenario: the built-in defaults (or ``path``) plus overrides."""
     return load_scenario(path, list(overrides))
+
+
+def validate_log(path) -> dict[str, int]:
+    """Validates every record of an MCAP log against its channel's JSON schema (with the
+    ``jsonschema`` package) and returns the count of records per topic.
+
+    Raises:
+        AssertionError: a record that fails its schema (the first of each topic shown).
+    """
+    import json
+
+    import jsonschema
+    from mcap.reader import make_reader
+
+    validators: dict[int, jsonschema.protocols.Validator] = {}
+    counts: dict[str, int] = {}
+    errors: dict[str, str] = {}
+    with open(path, "rb") as f:
+        for schema, channel, message in make_reader(f).iter_messages():
+            assert schema is not None and schema.encoding == "jsonschema", channel.topic
+            v = validators.get(schema.id)
+            if v is None:
+                spec = json.loads(schema.data)
+                jsonschema.Draft202012Validator.check_schema(spec)
+                v = validators[schema.id] = jsonschema.Draft202012Validator(spec)
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+            err = next(iter(v.iter_errors(json.loads(message.data))), None)
+            if err is not None and channel.topic not in errors:
+                errors[channel.topic] = f"{err.message} at {list(err.path)} in {message.data[:300]!r}"
+    assert not errors, f"{path}: records fail their schema: {errors}"
+    return counts

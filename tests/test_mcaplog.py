@@ -112,6 +112,8 @@ def test_files_are_standard_mcap_with_json_schemas(tmp_path: Path) -> None:
                 "F_e": {"type": "array", "items": {"type": "number"}},
                 "contact": {"type": "boolean"},
             },
+            "required": ["t", "x_s", "v_s", "F_e", "contact"],
+            "additionalProperties": False,
         }
         decoded = [json.loads(m.data) for _, _, m in reader.iter_messages()]
     assert decoded == [_expected(i) for i in range(50)]

@@ -180,3 +180,132 @@ def test_two_hosts_in_network_namespaces(namespaces, tmp_path: Path) -> None:
 def _inproc(ov: list[str], out: Path) -> Path:
     run_inprocess(make_scenario(*ov), log_dir=out, memory=False)
     return out
+
+
+@pytest.fixture
+def namespace_pair():
+    """Two fresh network namespaces joined by a veth pair (names unique to this test
+    run, so parallel runs never meet); removed afterwards. Yields (names, addresses)."""
+    if os.geteuid() != 0 or shutil.which("ip") is None:
+        pytest.fail("the namespace test needs root and iproute2 (CI runs as root)")
+    tag = uuid.uuid4().hex[:6]
+    names = (f"tlp-m-{tag}", f"tlp-s-{tag}")
+    devs = (f"tv-m{tag}", f"tv-s{tag}")  # interface names: at most 15 characters
+    addr = ("10.213.78.1", "10.213.78.2")
+    try:
+        for ns in names:
+            _ip("netns", "add", ns)
+        _ip("link", "add", devs[0], "type", "veth", "peer", "name", devs[1])
+        for ns, dev, a in zip(names, devs, addr, strict=True):
+            _ip("link", "set", dev, "netns", ns)
+            _ip("-n", ns, "addr", "add", f"{a}/24", "dev", dev)
+            _ip("-n", ns, "link", "set", dev, "up")
+            _ip("-n", ns, "link", "set", "lo", "up")
+        yield names, addr
+    finally:
+        subprocess.run(["ip", "link", "del", devs[0]], capture_output=True)  # if not moved yet
+        for ns in names:
+            subprocess.run(["ip", "netns", "del", ns], capture_output=True)
+
+
+#: real-time stations get a larger CPU share than the machine's other work (as a
+#: deployment would give them), so that other load does not starve their loops
+NICE = ["nice", "-n", "-10"]
+
+
+def test_one_time_base_across_namespaces_with_a_late_skewed_slave(namespace_pair, tmp_path: Path) -> None:
+    """Real time, two hosts (namespaces), the slave started 3 s after the master with its
+    clock skewed by +137 ms: the handshake recovers the offset to 1 ms, measured delay is
+    injected delay plus 0-5 ms both ways, and both logs share one absolute time axis.
+
+    The delay criterion needs loops that are not starved of CPU; a run whose loops
+    missed more than 2 % of their deadlines (other work on the machine) is run once more.
+    """
+    for attempt in range(2):
+        problems = _time_base_run(namespace_pair, tmp_path / f"try{attempt}")
+        if not problems:
+            return
+        loaded = [json.loads((tmp_path / f"try{attempt}" / f"{r}.json").read_text())["loop"]
+                  ["deadline_miss_ratio"] > 0.02 for r in ("master", "slave")]
+        if not any(loaded):
+            break
+    raise AssertionError(problems)
+
+
+def _time_base_run(namespaces: tuple, out: Path) -> list[str]:
+    """One run of the time-base test: asserts what holds under any load, returns the
+    delay figures that miss their target (load-sensitive)."""
+    from _support import validate_log
+    from teleop.common.runtime.mcaplog import read_arrays, read_metadata
+
+    (ns_m, ns_s), addr = namespaces
+    out.mkdir(parents=True)
+    skew_ns = 137_000_000
+    port = 7462
+    ov = [*SHORT_PRESS, "scenario.duration=2.0", 'scenario.clock="realtime"',
+          f'transport.master_listen=["tcp/{addr[0]}:{port}"]', "transport.master_connect=[]",
+          "transport.slave_listen=[]", f'transport.slave_connect=["tcp/{addr[0]}:{port}"]',
+          'transport.key_prefix="teleop/netns-clock"']
+    t_master = time.time_ns()
+    master = _spawn("master", ov, out, prefix=["ip", "netns", "exec", ns_m, *NICE])
+    time.sleep(3.0)
+    t_slave = time.time_ns()
+    slave = _spawn("slave", ov, out, prefix=["ip", "netns", "exec", ns_s, *NICE],
+                   extra_env={"TELEOP_TEST_CLOCK_SKEW_NS": str(skew_ns)})
+    for p in (master, slave):
+        _, err = p.communicate(timeout=60)
+        assert p.returncode == 0, err
+    t_end = time.time_ns()
+    reports = {r: json.loads((out / f"{r}.json").read_text()) for r in ("master", "slave")}
+    # 1. The offset (slave clock - master clock) recovers the skew within 1 ms, and the
+    #    estimate's own bound is below 1 ms too; both stations state the same.
+    for r in ("master", "slave"):
+        tb = reports[r]["time_base"]
+        assert abs(tb["offset_ns"] - skew_ns) < 1_000_000, tb
+        assert abs(tb["offset_ns"] - skew_ns) <= tb["uncertainty_ns"] < 1_000_000, tb
+        meta = read_metadata(out / f"{r}.mcap")["clock"]
+        assert int(meta["offset_ns"]) == tb["offset_ns"] and int(meta["start_ns"]) == tb["start_ns"]
+    unc = reports["slave"]["time_base"]["uncertainty_ns"] * 1e-9
+    # 2. Absolute log times (Unix ns on the master's clock, the test's clock too: only
+    #    the slave is skewed): the first state records of the two logs lie within one
+    #    period of each other, after the slave was started, and log_time = start + t.
+    logs = {r: read_arrays(out / f"{r}.mcap") for r in ("master", "slave")}
+    first = {}
+    for r in ("master", "slave"):
+        st = logs[r][f"/{r}/state"]
+        start = reports[r]["time_base"]["start_ns"]
+        np.testing.assert_allclose(st["log_time"] - start * 1e-9, st["t"], atol=1e-6)
+        first[r] = st["log_time"][0]
+        assert t_slave * 1e-9 < first[r] < t_end * 1e-9
+    assert t_master < t_slave
+    assert abs(first["master"] - first["slave"]) <= 4e-3  # the slave's period (250 Hz)
+    for r in ("master", "slave"):
+        validate_log(out / f"{r}.mcap")
+    # 3. Measured = injected + transport (+ the receiver's step): never below zero
+    #    beyond the uncertainty, and in [0, 5] ms for 99 % of the delivered packets both
+    #    ways. A receiver's loop stall (its /loop shows a step started > 1 ms late) at a
+    #    packet's arrival or delivery delays that packet, which is the loop's fault,
+    #    not the clock's: such packets are left out of the 99 % (at most 20 % of them).
+    problems = []
+    for r in ("master", "slave"):
+        rx = logs[r]["/channel/rx"]
+        sel = rx["event"] == "delivered"
+        assert sel.sum() > 300
+        inj, lat, t_rx = rx["injected_delay"][sel], rx["lateness"][sel], rx["t"][sel]
+        excess = rx["measured_delay"][sel] - inj
+        assert excess.min() >= -unc, (r, excess.min(), unc)
+        loop = logs[r]["/loop"]
+        stalled = np.sort(loop["t"][loop["period_error"] > 1e-3])
+
+        def clear(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+            return np.searchsorted(stalled, b, side="right") == np.searchsorted(stalled, a)
+
+        arrival = t_rx - lat - inj
+        calm = clear(arrival - 2e-3, arrival + 1e-3) & clear(t_rx - 2e-3, t_rx + 1e-3)
+        inside = (excess[calm] >= 0) & (excess[calm] <= 5e-3)
+        figures = (f"{r}: calm {calm.mean():.3f}, inside {inside.mean():.4f}, excess percentiles "
+                   f"0/50/99/100 {np.round(np.percentile(excess, [0, 50, 99, 100]) * 1e3, 2)} ms")
+        print(figures)
+        if calm.mean() < 0.8 or inside.mean() < 0.99:
+            problems.append(figures)
+    return problems

@@ -8,8 +8,9 @@
   give identical logs whatever the real network did. No deadlock: each side only
   waits for the peer to reach its own current time, and each publishes the state of
   the time it has reached.
-- :func:`realtime_loop`: wall-clock steps at the configured rate, paced by sleeps
-  with a short busy tail (a pure Python spin starves Zenoh's threads of the GIL);
+- :func:`realtime_loop`: wall-clock steps at the configured rate from the common start
+  instant of the two stations, paced by polling waits with a short busy tail (a pure
+  Python spin starves Zenoh's threads of the GIL); packets are taken at their arrival;
   counts deadline misses (a step that ends after its period) and period jitter.
 - :class:`LockstepInbox` is shared by the lockstep loop and the in-process runner
   so both make the same admissions.
@@ -23,12 +24,13 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from teleop.channel.clock_sync import TimeBase
 from teleop.channel.transport import Transport
 from teleop.common.errors import TeleopError
 from teleop.common.runtime.node import StationNode
 from teleop.common.wire.messages import Message
 
-__all__ = ["LockstepInbox", "LockstepTimeout", "LoopStats", "lockstep_loop", "realtime_loop"]
+__all__ = ["LockstepInbox", "LockstepTimeout", "LoopStats", "StartMissed", "lockstep_loop", "realtime_loop"]
 
 
 class LockstepTimeout(TeleopError, TimeoutError):
@@ -150,15 +152,46 @@ def _fine_timer_slack() -> None:
         pass
 
 
-def realtime_loop(node: StationNode, transport: Transport, *, spin_s: float = 8e-5) -> LoopStats:
+class StartMissed(TeleopError, RuntimeError):
+    """The loop was ready only after the agreed common start instant."""
+
+
+#: how often the real-time loop looks for packets while it waits for its next step [ns]
+POLL_NS = 500_000
+
+
+def _wait_polling(transport: Transport, node: StationNode, clock: Any, start: int, until: int) -> None:
+    """Waits until ``until`` (on ``clock``), ingesting each packet at its arrival time:
+    the transport is polled every :data:`POLL_NS` of the wait (a few wake-ups per
+    period, not a spin), so a packet's arrival is known to that much rather than to
+    the receiver's period."""
+    link = node.link
+    while (remaining := until - clock()) > 0:
+        time.sleep(min(remaining, POLL_NS) * 1e-9)
+        packets = transport.drain()
+        if packets:
+            arrival = clock() - start
+            for raw in packets:
+                link.ingest(raw, arrival)
+
+
+def realtime_loop(node: StationNode, transport: Transport, *, time_base: TimeBase | None = None,
+                  spin_s: float = 8e-5) -> LoopStats:
     """Runs the node on the wall clock at its rate.
 
-    Each step ``k`` starts at ``start + k dt``: the loop sleeps until ``spin_s``
-    before it, then yields in a short busy tail. Arrivals and deliveries are taken
-    on the control grid ``k dt`` (a packet seen at step k with delay d is delivered at
-    the first step at or after ``k dt + d``); the logged lateness is the real start of
-    the delivering step minus that schedule. The station integrates its nominal
-    period.
+    Step ``k`` starts at ``start + k dt``, where ``start`` is the common start instant
+    of ``time_base`` (both stations start together, so run time ``t`` means the same on
+    both; see :mod:`teleop.channel.clock_sync`), or now when None. Between steps the
+    loop waits polling the transport, and ingests each packet at its real arrival time
+    (to the 0.5 ms of the poll); until ``spin_s`` before the step it then yields in a
+    short busy tail. Deliveries are judged on the control grid ``k dt`` (a packet that
+    arrived at ``a`` with delay ``d`` is delivered at the first step at or after
+    ``a + d``); the logged lateness is the real start of the delivering step minus
+    that schedule, and the measured delay runs from the packet's send instant on the
+    common clock. The station integrates its nominal period.
+
+    Raises:
+        StartMissed: the loop was ready only after the agreed start instant.
     """
     stats = LoopStats()
     steps = n_steps(node)
@@ -171,21 +204,31 @@ def realtime_loop(node: StationNode, transport: Transport, *, spin_s: float = 8e
     gc.collect()
     gc.freeze()
     _fine_timer_slack()
-    start = clock()
+    if time_base is None:
+        start = clock()
+        origin = time.time_ns()
+    else:
+        # The common clock (the master's) mapped once onto the monotonic one that paces.
+        now_ref, now_mono = time_base.reference_now_ns(), clock()
+        start = now_mono + (time_base.start_ns - now_ref)
+        origin = time_base.start_ns
+        late = now_mono - start
+        if late > 0:
+            raise StartMissed(f"{node.role}: ready {late * 1e-6:.1f} ms after the common start instant")
+        link.wall_origin_ns = origin
+        rec.log_origin_ns = origin
+    node.wall_clock_ns = lambda: origin + (clock() - start)
+    while clock() < start:
+        time.sleep(max(0.0, (start - clock()) * 1e-9 - spin_s))
     node.publish()
     for k in range(steps):
         target = start + k * period
-        remaining = target - clock()
-        if remaining > spin_s * 1e9:
-            time.sleep((remaining - spin_s * 1e9) * 1e-9)
+        _wait_polling(transport, node, clock, start, target - round(spin_s * 1e9))
         while clock() < target:
             time.sleep(0)
         s0 = clock()
-        # Arrivals are taken on the control grid (the step at which the loop sees
-        # them), like deliveries: the schedule is then immune to the loop's jitter,
-        # which shows up as lateness against the real time s0 instead.
         for raw in transport.drain():
-            link.ingest(raw, k * period)
+            link.ingest(raw, s0 - start)
         node.step(wall_ns=s0 - start)
         s1 = clock()
         miss = s1 > target + period

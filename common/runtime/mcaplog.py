@@ -26,7 +26,13 @@ Determinism:
 Non-finite floats:
     JSON has no NaN or infinity; such values are written as ``null`` (a strict JSON
     parser, as Foxglove's, then still reads the message). :func:`read_messages`
-    returns them as ``None`` and :func:`read_topic_arrays` as ``nan``.
+    returns them as ``None`` and :func:`read_topic_arrays` as ``nan``. A field that
+    some records leave undefined is declared ``"number_or_null"`` so that its records
+    still validate against the channel's schema; a ``"number"`` field must be finite.
+
+Schemas:
+    ``{"type": "object", "properties": ..., "required": [every field],
+    "additionalProperties": false}``: every record carries exactly its fields.
 
 Messages are read back in the order they were written (which is log-time order when
 the caller writes in time order).
@@ -68,6 +74,9 @@ __all__ = [
 #: Field type names accepted by :meth:`McapLog.add_topic` -> JSON-schema fragment.
 FIELD_TYPES: dict[str, dict[str, Any]] = {
     "number": {"type": "number"},
+    # a number that some records leave undefined (written as null, e.g. the delays of a
+    # packet that was never delivered): JSON has no NaN, and null is what it reads as
+    "number_or_null": {"type": ["number", "null"]},
     "integer": {"type": "integer"},
     "string": {"type": "string"},
     "boolean": {"type": "boolean"},
@@ -319,6 +328,8 @@ class McapLog:
         schema = {
             "type": "object",
             "properties": {name: FIELD_TYPES[kind] for name, kind in props.items()},
+            "required": list(props),
+            "additionalProperties": False,
         }
         schema_bytes = json.dumps(schema, separators=(",", ":")).encode()
         schema_name = topic.strip("/").replace("/", ".") or topic
@@ -557,10 +568,18 @@ class _Scan:
                     return {}
                 try:
                     props = json.loads(schema.data).get("properties", {})
-                    return {name: str(spec.get("type", "")) for name, spec in props.items()}
+                    return {name: _kind(spec.get("type", "")) for name, spec in props.items()}
                 except (ValueError, AttributeError):
                     return {}
         return {}
+
+
+def _kind(json_type: Any) -> str:
+    """Column kind of a JSON-schema ``type``: a nullable ``["number", "null"]`` is a number."""
+    if isinstance(json_type, list):
+        rest = [t for t in json_type if t != "null"]
+        return str(rest[0]) if len(rest) == 1 else ""
+    return str(json_type)
 
 
 def read_messages(

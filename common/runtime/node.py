@@ -114,7 +114,9 @@ class StationNode:
         timeout = max(sc.watchdog.timeout_periods * peer_cfg.period_ns, 2 * self.period_ns + peer_cfg.period_ns)
         self.watchdog = Watchdog(int(timeout), sc.watchdog.fade_time, sc.watchdog.resume_time)
         self._send = send
-        self._wall_clock = wall_clock
+        #: the clock of the packets' ``wall`` send stamps [ns]; the real-time loop sets
+        #: it to the run's common clock (the master's, Unix ns); None: stamps are 0
+        self.wall_clock_ns: Callable[[], int] | None = time.time_ns if wall_clock else None
         self.seq = 0
         self.sent = 0
         self.k = 0
@@ -148,7 +150,7 @@ class StationNode:
         else:
             data = {"x_s": view.x, "v_s": view.v, "F_e": view.F_e}
         data.update(self.port.outgoing(view))
-        wall = time.time_ns() if self._wall_clock else 0
+        wall = self.wall_clock_ns() if self.wall_clock_ns is not None else 0
         self._send(self.codec.encode(seq=self.seq, step=self.k, t=t, wall_ns=wall, data=data))
         self.seq += 1
         self.sent += 1

@@ -3,7 +3,10 @@
 ``teleop master`` and ``teleop slave`` both come here. Order of events: load and
 validate the scenario (a bad one fails before anything opens); build the node (the
 scheme's start-up check runs here); open the log and the Zenoh session; handshake with
-the peer; run the loop (lockstep or real time); say ``bye``; close the log and the
+the peer; agree one time base (the clock offset and a common start instant,
+:mod:`teleop.channel.clock_sync`, stated in the log's ``"clock"`` metadata and the
+report's ``time_base``); run the loop (lockstep or real time, the latter from the
+common start, with absolute MCAP log times); say ``bye``; close the log and the
 session. The session and the log are closed on every exit path: normal end, an
 error, SIGINT or SIGTERM (an open zenoh-python session would keep the process alive).
 """
@@ -30,6 +33,10 @@ from teleop.common.wire.ports import keys
 __all__ = ["add_station_arguments", "fingerprint", "run_station", "run_station_cli"]
 
 log = logging.getLogger("teleop")
+
+#: the common start instant is this long after the clock exchange [s]: time for the
+#: start message to arrive and for both loops to get ready (a collector pass)
+START_LEAD_S = 0.5
 
 
 def add_station_arguments(p: argparse.ArgumentParser) -> None:
@@ -86,15 +93,21 @@ def run_station(role: str, scenario: Scenario, out_dir: str | Path) -> dict[str,
             t0 = time.perf_counter()
             transport.handshake(fingerprint(scenario), scenario.transport.startup_timeout)
             log.info("%s: peer found after %.3f s", role, time.perf_counter() - t0)
+            # One time base (also in lockstep, where it is only stated: times stay simulated).
+            time_base = transport.synchronise_clocks(lead_s=START_LEAD_S,
+                                                     timeout_s=scenario.transport.startup_timeout)
+            log.info("%s: slave clock - master clock = %.3f +- %.3f ms", role,
+                     time_base.offset_ns * 1e-6, time_base.uncertainty_ns * 1e-6)
+            mlog.add_metadata("clock", time_base.metadata(realtime=not lockstep))
             try:
                 if lockstep:
                     stats = lockstep_loop(node, transport, timeout_s=scenario.transport.lockstep_timeout)
                 else:
-                    stats = realtime_loop(node, transport)
+                    stats = realtime_loop(node, transport, time_base=time_base)
             finally:
                 transport.bye()
         report = {"role": role, "clock": scenario.scenario.clock, "loop": stats.as_dict(),
-                  "channel": node.counters(), "node": repr(node)}
+                  "channel": node.counters(), "time_base": time_base.as_dict(), "node": repr(node)}
         (out / f"{role}.json").write_text(json.dumps(report, indent=2))
         return report
     finally:

@@ -1,6 +1,8 @@
 """Where a station node writes what it logs: an MCAP file, memory, or both.
 
-Topics and fields (times [s], vectors of length dof) — the MCAP schema and the
+MCAP ``log_time`` is the run time plus :attr:`Recorder.log_origin_ns` (the common
+start instant, Unix ns, in real time; 0 in simulated time); the ``t`` fields are run
+time. Topics and fields (times [s], vectors of length dof) — the MCAP schema and the
 in-memory columns are the same, so metrics read either:
 
 - ``/master/state``: t, seq, x_m, v_m, F_h, F_fb, x_ref — also the send record: the
@@ -27,9 +29,11 @@ STATE_TOPICS: dict[str, dict[str, str]] = {
                       "F_fb": "array", "x_ref": "array"},
     "/slave/state": {"t": "number", "seq": "integer", "x_s": "array", "v_s": "array", "F_e": "array",
                      "x_ref": "array", "contact": "boolean"},
-    "/channel/rx": {"t": "number", "seq": "integer", "stamp": "number", "event": "string",
-                    "injected_delay": "number", "measured_delay": "number", "lateness": "number",
-                    "reason": "string"},
+    # stamp and delays are null where undefined: a rejected packet has no stamp, a lost
+    # one no delay, only a delivered one a lateness
+    "/channel/rx": {"t": "number", "seq": "integer", "stamp": "number_or_null", "event": "string",
+                    "injected_delay": "number_or_null", "measured_delay": "number_or_null",
+                    "lateness": "number_or_null", "reason": "string"},
     "/watchdog": {"t": "number", "event": "string", "silence": "number"},
     "/loop": {"t": "number", "step_time": "number", "period_error": "number",
               "deadline_miss": "boolean"},
@@ -48,15 +52,18 @@ class Recorder:
     def __init__(self, log: McapLog | None, memory: bool, topics: Mapping[str, Mapping[str, str]]) -> None:
         self.log = log
         self.memory = memory
+        #: added to the run time [ns] to give MCAP ``log_time``: the common start
+        #: instant (Unix ns) in real time, 0 in simulated time
+        self.log_origin_ns = 0
         self._rows: dict[str, list[Mapping[str, Any]]] = {t: [] for t in topics}
         if log is not None:
             for topic, props in topics.items():
                 log.add_topic(topic, props)
 
     def write(self, topic: str, time_ns: int, payload: Mapping[str, Any]) -> None:
-        """Records one message on ``topic`` at ``time_ns``."""
+        """Records one message on ``topic`` at run time ``time_ns``."""
         if self.log is not None:
-            self.log.write(topic, time_ns, payload)
+            self.log.write(topic, time_ns + self.log_origin_ns, payload)
         if self.memory:
             self._rows[topic].append(payload)
 
