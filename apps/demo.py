@@ -159,6 +159,10 @@ def run(args: argparse.Namespace) -> int:
 
         plot_logs([out / "master.mcap", out / "slave.mcap"], out / "plot.png")
     m = s["metrics"]
+    tb = s["time_base"]
+    if tb:
+        print(f"  clock offset slave - master: {tb['offset_s'] * 1e3:+.3f} ms +- {tb['uncertainty_s'] * 1e3:.3f} ms "
+              f"(best of {tb['exchanges']} round trips); log times: {tb['log_time']}")
     d = s["delay"]["master_to_slave"].get("injected_delay", {})
     print(f"  steps: master {s['steps']['master']}, slave {s['steps']['slave']}; deadline misses: "
           f"master {s['deadline_misses']['master']}, slave {s['deadline_misses']['slave']}")
@@ -168,6 +172,10 @@ def run(args: argparse.Namespace) -> int:
     if d:
         print(f"  injected delay master->slave: {d['min'] * 1e3:.0f}-{d['max'] * 1e3:.0f} ms "
               f"(mean {d['mean'] * 1e3:.0f} ms)")
+    for direction, stats in s["delay"].items():
+        if "measured_delay" in stats and "injected_delay" in stats:
+            print(f"  measured - injected delay {direction}: mean "
+                  f"{(stats['measured_delay']['mean'] - stats['injected_delay']['mean']) * 1e3:.2f} ms")
     print(f"  contact: max force {m['max_contact_force']:.2f} N, hold force {m['hold_force_mean']:.2f} N, "
           f"contact losses {m['contact_losses']}, stable {m['stable']}")
     print(f"  free-motion tracking error (RMS): {m['free_motion_tracking_rms'] * 1e3:.2f} mm")

@@ -31,6 +31,11 @@ def test_demo_writes_logs_summary_and_plot(tmp_path: Path) -> None:
     assert s["max_contact_force_N"] > 1.0  # reached the wall
     assert 0 < s["free_motion_tracking_rms_m"] < 0.02
     assert s["metrics"]["finite"]
+    # One machine, one clock: the estimated offset is 0 within its bound; lockstep logs
+    # keep simulated (run) times.
+    tb = s["time_base"]
+    assert tb["exchanges"] >= 8 and abs(tb["offset_s"]) <= tb["uncertainty_s"] < 1e-3
+    assert tb["log_time"] == "run time" and "clock offset" in p.stdout
 
 
 @pytest.mark.parametrize(("args", "words"), [

@@ -96,24 +96,41 @@ def test_synchronise_recovers_a_skewed_clock_and_agrees_one_start() -> None:
     assert 0 < slave.start_ns - time.time_ns() < 100 * MS
 
 
-LOCKSTEP = [*SHORT_PRESS, "scenario.duration=2.5", 'scenario.clock="lockstep"',
-            "channel.master_to_slave.loss={kind=\"bernoulli\", p=0.05}",
-            "channel.slave_to_master.loss={kind=\"bernoulli\", p=0.05}"]
+LOCKSTEP = [*SHORT_PRESS, "scenario.duration=2.5", 'scenario.clock="lockstep"']
+LOSSY = ["channel.master_to_slave.loss={kind=\"bernoulli\", p=0.05}",
+         "channel.slave_to_master.loss={kind=\"bernoulli\", p=0.05}"]
+JITTER_TDP = ['scheme={name="tdp"}', 'channel.master_to_slave.delay={kind="jitter", base=0.02, spread=0.03}']
 
 
-def test_lockstep_logs_validate_and_keep_simulated_times(tmp_path: Path) -> None:
-    run_inprocess(make_scenario(*LOCKSTEP), log_dir=tmp_path, memory=False)
-    for role, topics in (("master", {"/master/state", "/channel/rx"}),
+@pytest.mark.parametrize(("variant", "event"), [(LOSSY, "dropped"), (JITTER_TDP, "overtaken")])
+def test_lockstep_logs_validate_and_keep_simulated_times(tmp_path: Path, variant: list[str], event: str) -> None:
+    run_inprocess(make_scenario(*LOCKSTEP, *variant), log_dir=tmp_path, memory=False)
+    for role, topics in (("master", {"/master/state", "/channel/rx", "/scheme"}),
                          ("slave", {"/slave/state", "/channel/rx"})):
         path = tmp_path / f"{role}.mcap"
         counts = validate_log(path)
         assert topics <= set(counts) and min(counts.values()) > 0, counts
-        rx = read_arrays(path, ["/channel/rx"])["/channel/rx"]
-        assert (rx["event"] == "dropped").any() and np.isnan(rx["measured_delay"][rx["event"] == "dropped"]).all()
         state = read_arrays(path, [f"/{role}/state"])[f"/{role}/state"]
         np.testing.assert_allclose(state["log_time"], state["t"], atol=1e-12)  # simulated: log_time = t
         clock = read_metadata(path)["clock"]
         assert (clock["clock"], clock["log_time_origin_ns"], clock["offset_ns"]) == ("simulated", "0", "0")
+    rx = read_arrays(tmp_path / "slave.mcap", ["/channel/rx"])["/channel/rx"]
+    # the events whose delays are undefined (null in the log, nan here) are there
+    assert np.isnan(rx["lateness"][rx["event"] == event]).all() and (rx["event"] == event).sum() > 10
+
+
+def test_a_rejected_packet_record_validates(tmp_path: Path) -> None:
+    """A rejected packet has no stamp and no delays: its record still validates."""
+    from teleop.common.runtime.mcaplog import McapLog
+    from teleop.common.runtime.node import StationNode
+
+    with McapLog(tmp_path / "slave.mcap") as log:
+        node = StationNode("slave", make_scenario(*LOCKSTEP), send=lambda b: None, schedule="stamp", log=log)
+        node.link.ingest(b"\x81\xa1v\x07", 0)  # a msgpack map of another schema version
+        node.close()
+    assert validate_log(tmp_path / "slave.mcap") == {"/channel/rx": 1}
+    rx = read_arrays(tmp_path / "slave.mcap", ["/channel/rx"])["/channel/rx"]
+    assert list(rx["event"]) == ["rejected"] and np.isnan(rx["stamp"]).all()
 
 
 def test_realtime_logs_validate_with_absolute_log_times(station_pair, tmp_path: Path) -> None:
