@@ -32,7 +32,7 @@ class Message:
         seq: sender's sequence number.
         step: sender's control step.
         t: stamp: sender's time of the state [s].
-        wall_ns: sender's wall clock at send [ns].
+        wall_ns: send instant [ns] on the run's common clock (real time), or 0.
         data: payload fields; vectors as float arrays of shape (dof,), scalars as float.
     """
 

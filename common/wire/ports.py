@@ -41,7 +41,8 @@ CTL_BYE = "bye"
 
 #: Envelope fields every message carries: schema version, type, sequence number
 #: (0, 1, 2, ... per sender), control step, stamp (sender's time of the state [s],
-#: simulated or since the run start) and the sender's wall clock at send [ns].
+#: simulated or since the run start) and the send instant [ns] (real time: Unix ns on
+#: the run's common clock, the master's, see teleop.channel.clock_sync; lockstep: 0).
 ENVELOPE = ("v", "type", "seq", "step", "t", "wall")
 
 
