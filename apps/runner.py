@@ -16,6 +16,7 @@ from typing import Any
 
 import teleop.master  # noqa: F401  (registers the master station factory)
 import teleop.slave  # noqa: F401  (registers the slave station factory)
+from teleop.channel.clock_sync import simulated_time_base
 from teleop.channel.run_identity import new_run_id
 from teleop.channel.transport import LoopbackPair
 from teleop.common.runtime.drivers import LockstepInbox, n_steps
@@ -54,7 +55,9 @@ def run_inprocess(scenario: Scenario, *, log_dir: str | Path | None = None,
         Path(log_dir).mkdir(parents=True, exist_ok=True)
         for role in logs:
             logs[role] = McapLog(Path(log_dir) / f"{role}.mcap", chunk_size=scenario.log.chunk_size,
-                                 flush_interval_s=None, metadata=log_metadata(scenario))
+                                 flush_interval_s=None,
+                                 metadata={**log_metadata(scenario),
+                                           "clock": simulated_time_base(role).metadata(realtime=False)})
     run_id = new_run_id()  # no handshake here: a fresh id all the same (never in a logged message)
     try:
         master = StationNode("master", scenario, send=pair.master.send, schedule="stamp",

@@ -42,7 +42,9 @@ CTL_BYE = "bye"
 #: Envelope fields every message carries: schema version, type, run id (the u64 agreed
 #: at the handshake, :mod:`teleop.channel.run_identity`), sequence number (0, 1, 2, ...
 #: per sender, unsigned 64-bit on the wire), control step, stamp (sender's time of the
-#: state [s], simulated or since the run start) and the sender's wall clock at send [ns].
+#: state [s], simulated or since the run start) and the send instant [ns] (real time:
+#: Unix ns on the run's common clock, the master's, see teleop.channel.clock_sync;
+#: lockstep: 0).
 ENVELOPE = ("v", "type", "run", "seq", "step", "t", "wall")
 
 
