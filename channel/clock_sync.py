@@ -162,7 +162,7 @@ def simulated_time_base(role: str) -> TimeBase:
 
 def synchronise(role: str, put: Callable[[bytes], None], recv: Callable[[], bytes | None], *,
                 exchanges: int = 16, lead_s: float = 0.5, timeout_s: float = 10.0,
-                clock: Callable[[], int] = local_clock_ns) -> TimeBase:
+                clock: Callable[[], int] = local_clock_ns, run_id: int | None = None) -> TimeBase:
     """Runs the offset exchange and agrees the start instant (see the module doc).
 
     Args:
@@ -173,14 +173,44 @@ def synchronise(role: str, put: Callable[[bytes], None], recv: Callable[[], byte
         lead_s: the start instant is this long after the master received the result.
         timeout_s: wall time the whole exchange may take.
         clock: this station's clock [ns].
+        run_id: the run id agreed at the handshake: every message of the exchange
+            carries it, and one without it (a stranger's, another run's) is ignored, as
+            is one with malformed numbers; None: no run id (unit tests).
 
     Raises:
         ClockSyncError: the peer did not complete the exchange within ``timeout_s``.
     """
     deadline = time.monotonic() + timeout_s
+    if run_id is not None:
+        def send(raw: bytes) -> None:
+            put(_with_run(raw, run_id))
+
+        def take() -> bytes | None:
+            while (raw := recv()) is not None:
+                msg = decode_control(raw)
+                if msg is not None and msg.get("run") == run_id:
+                    return raw
+            return None
+    else:
+        send, take = put, recv
     if role == "master":
-        return _serve(put, recv, lead_s, deadline, clock)
-    return _measure(put, recv, exchanges, deadline, clock)
+        return _serve(send, take, lead_s, deadline, clock)
+    return _measure(send, take, exchanges, deadline, clock)
+
+
+def _with_run(raw: bytes, run_id: int) -> bytes:
+    """A control message with the run id added."""
+    msg = decode_control(raw)
+    assert msg is not None
+    kind, role = msg.pop("type"), msg.pop("role")
+    msg.pop("v", None)
+    return encode_control(kind, role, **msg, run=run_id)
+
+
+def _int(msg: dict, key: str, bound: int = 1 << 62) -> int | None:
+    """``msg[key]`` if it is an integer within ``±bound``, else None (the message is ignored)."""
+    x = msg.get(key)
+    return x if type(x) is int and -bound <= x <= bound else None
 
 
 def _next(recv: Callable[[], bytes | None], peer: str, deadline: float, what: str,
@@ -212,11 +242,13 @@ def _serve(put: Callable[[bytes], None], recv: Callable[[], bytes | None], lead_
         if kind == CTL_PING:
             put(encode_control(CTL_PONG, "master", id=msg.get("id"), t1=msg.get("t1"), t2=t2, t3=clock()))
         elif kind == CTL_SYNC:
+            fields = [_int(msg, k) for k in ("offset_ns", "uncertainty_ns", "rtt_ns", "exchanges")]
+            if any(f is None for f in fields):
+                continue  # malformed: ignored
             if start_ns is None:
                 start_ns = clock() + round(lead_s * 1e9)
             put(encode_control(CTL_START, "master", start_ns=start_ns))
-            return TimeBase("master", start_ns, int(msg["offset_ns"]), int(msg["uncertainty_ns"]),
-                            int(msg["rtt_ns"]), int(msg["exchanges"]))
+            return TimeBase("master", start_ns, *fields)  # type: ignore[arg-type]
         # stale hellos of the handshake and anything else: ignored
 
 
@@ -231,8 +263,10 @@ def _measure(put: Callable[[bytes], None], recv: Callable[[], bytes | None], n: 
         retry = time.monotonic() + 0.2  # a ping lost (e.g. during the handshake): again
         while (msg := _next(recv, "master", deadline, "pong", until=retry)) is not None:
             t4 = clock()
-            if msg["type"] == CTL_PONG and msg.get("id") == ident and msg.get("t1") == t1:
-                done.append(Exchange(t1, int(msg["t2"]), int(msg["t3"]), t4))
+            t2, t3 = _int(msg, "t2"), _int(msg, "t3")
+            if msg["type"] == CTL_PONG and msg.get("id") == ident and msg.get("t1") == t1 \
+                    and t2 is not None and t3 is not None:
+                done.append(Exchange(t1, t2, t3, t4))
                 break
     best = best_exchange(done)
     offset = round(best.offset_ns)
@@ -243,5 +277,7 @@ def _measure(put: Callable[[bytes], None], recv: Callable[[], bytes | None], n: 
         put(result)
         retry = time.monotonic() + 0.2
         while (msg := _next(recv, "master", deadline, "start instant", until=retry)) is not None:
-            if msg["type"] == CTL_START:
-                return TimeBase("slave", int(msg["start_ns"]), offset, unc, best.rtt_ns, len(done))
+            start = _int(msg, "start_ns")
+            # a start instant more than a minute away from now (on the master's clock) is not genuine
+            if msg["type"] == CTL_START and start is not None and abs(start - (clock() - offset)) < 60 * 10**9:
+                return TimeBase("slave", start, offset, unc, best.rtt_ns, len(done))

@@ -216,7 +216,8 @@ class ZenohTransport(Transport):
             sample = self._ctl_sub.try_recv()
             return None if sample is None else sample.payload.to_bytes()
 
-        return synchronise(self.role, self._ctl_pub.put, recv, lead_s=lead_s, timeout_s=timeout_s)
+        return synchronise(self.role, self._ctl_pub.put, recv, lead_s=lead_s, timeout_s=timeout_s,
+                           run_id=self.run_id)
 
     def send(self, data: bytes) -> None:
         self._pub.put(data)

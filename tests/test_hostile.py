@@ -222,3 +222,38 @@ def test_slave_yields_above_its_contact_force_limit_and_master_clamps() -> None:
     out = m._clamp_rendered(F_in, 0)
     assert out.tolist() == [20.0] and m.clamped_steps == 1
     assert m._clamp_rendered(np.array([-7.0]), 1).tolist() == [-7.0]
+
+
+def test_clock_exchange_ignores_strangers_and_malformed_numbers() -> None:
+    """The clock exchange after the handshake carries the run id: a stranger's ``start``
+    or ``sync`` (no run id, or malformed numbers) is ignored, the genuine one taken."""
+    import threading
+    from collections import deque
+
+    from teleop.channel.clock_sync import synchronise
+    from teleop.common.wire.messages import encode_control
+
+    class Pipe:
+        def __init__(self) -> None:
+            self.q: deque[bytes] = deque()
+
+        def put(self, raw: bytes) -> None:
+            self.q.append(raw)
+
+        def recv(self) -> bytes | None:
+            return self.q.popleft() if self.q else None
+
+    up, down = Pipe(), Pipe()  # slave -> master, master -> slave
+    # what a rogue injects first: a far-away start, a sync with junk, both without and with the run id
+    down.put(encode_control("start", "master", start_ns=1))
+    down.put(encode_control("start", "master", start_ns=2**62, run=RUN))
+    up.put(encode_control("sync", "slave", offset_ns="x", uncertainty_ns=1, rtt_ns=1, exchanges=1, run=RUN))
+    up.put(encode_control("sync", "slave", offset_ns=5, uncertainty_ns=1, rtt_ns=1, exchanges=1))
+    out = {}
+    th = threading.Thread(target=lambda: out.update(master=synchronise(
+        "master", down.put, up.recv, lead_s=0.05, timeout_s=10, run_id=RUN)))
+    th.start()
+    slave = synchronise("slave", up.put, down.recv, exchanges=4, lead_s=0.05, timeout_s=10, run_id=RUN)
+    th.join(10)
+    assert out["master"].start_ns == slave.start_ns and abs(slave.start_ns - time.time_ns()) < 10**10
+    assert out["master"].offset_ns == slave.offset_ns
