@@ -32,6 +32,10 @@ __all__ = ["HandshakeError", "LoopbackPair", "Transport", "ZenohTransport", "zen
 log = logging.getLogger(__name__)
 
 
+#: Packets the real-time receive ring holds (at 1 kHz a genuine peer fills 1 per ms).
+RX_RING = 2048
+
+
 class HandshakeError(TeleopError, RuntimeError):
     """The peer was not found in time, or runs another scenario."""
 
@@ -143,7 +147,11 @@ class ZenohTransport(Transport):
                 keys.outgoing(role), congestion_control=cc, priority=zenoh.Priority.REAL_TIME,
                 express=True)
             self._sub = self.session.declare_subscriber(
-                keys.incoming(role), zenoh.handlers.FifoChannel(1 << 16))
+                keys.incoming(role),
+                # Real time: a ring that drops the oldest packets when full, so a flood can
+                # neither block the session nor queue the genuine packets for seconds.
+                # Lockstep: a FIFO, nothing may be lost.
+                zenoh.handlers.FifoChannel(1 << 16) if lockstep else zenoh.handlers.RingChannel(RX_RING))
             self._ctl_pub = self.session.declare_publisher(
                 keys.ctl_out(role), congestion_control=zenoh.CongestionControl.BLOCK,
                 reliability=zenoh.Reliability.RELIABLE)
