@@ -12,7 +12,7 @@ from teleop.common.config import Scenario
 from teleop.common.mcaplog import read_arrays
 from teleop.common.metrics import run_metrics
 
-__all__ = ["delay_stats", "summarize_run"]
+__all__ = ["delay_stats", "fixture_summary", "summarize_run"]
 
 
 def delay_stats(rx: dict[str, np.ndarray]) -> dict[str, Any]:
@@ -33,11 +33,44 @@ def delay_stats(rx: dict[str, np.ndarray]) -> dict[str, Any]:
     return out
 
 
+def fixture_summary(topics: dict[str, dict[str, np.ndarray]], dt: float) -> dict[str, Any]:
+    """``fixtures`` and ``feedback`` of summary.json from the slave's ``/fixture/<name>`` and
+    ``/slave/state`` columns (the ``position`` slave, chapter 2); empty without fixtures.
+
+    ``fixtures[name]``: kind (hard|soft), unit (m|rad|px), max_violation (of the measured
+    arm, in that unit), active_s (seconds a hard row binds / a soft row is violated),
+    max_feedback_N (largest norm of its contribution to F_v,m). ``feedback``: the largest
+    |F_v,m| while no fixture is active (free motion) and its mean while one is.
+    """
+    names = sorted(k for k in topics if k.startswith("/fixture/") and len(topics[k].get("t", ())))
+    if not names:
+        return {}
+    fixtures: dict[str, Any] = {}
+    any_active = None
+    for topic in names:
+        c = topics[topic]
+        active = np.asarray(c["active"], dtype=bool)
+        any_active = active.copy() if any_active is None else any_active | active
+        F = np.linalg.norm(np.asarray(c["F"], dtype=float), axis=1)
+        fixtures[topic.removeprefix("/fixture/")] = {
+            "kind": "hard" if bool(c["hard"][0]) else "soft", "unit": str(c["unit"][0]),
+            "max_violation": float(np.max(c["violation"])), "active_s": float(active.sum() * dt),
+            "max_feedback_N": float(F.max())}
+    state = topics.get("/slave/state", {})
+    feedback: dict[str, Any] = {}
+    if state and any_active is not None and len(state.get("F_e", ())) == any_active.size:
+        Fe = np.linalg.norm(np.asarray(state["F_e"], dtype=float), axis=1)
+        free, contact = Fe[~any_active], Fe[any_active]
+        feedback = {"free_motion_max_N": float(free.max()) if free.size else 0.0,
+                    "contact_mean_N": float(contact.mean()) if contact.size else 0.0}
+    return {"fixtures": fixtures, "feedback": feedback}
+
+
 def summarize_run(scenario: Scenario, out_dir: str | Path) -> dict[str, Any]:
     """Builds (and writes) ``out_dir/summary.json`` from master/slave logs and reports."""
     out = Path(out_dir)
     m = read_arrays(out / "master.mcap", ["/master/state", "/channel/rx"])
-    s = read_arrays(out / "slave.mcap", ["/slave/state", "/channel/rx"])
+    s = read_arrays(out / "slave.mcap")
     reports = {role: json.loads((out / f"{role}.json").read_text()) for role in ("master", "slave")}
     metrics = run_metrics(scenario, m["/master/state"], s["/slave/state"])
     summary = {
@@ -63,5 +96,6 @@ def summarize_run(scenario: Scenario, out_dir: str | Path) -> dict[str, Any]:
         "free_motion_tracking_rms_m": metrics["free_motion_tracking_rms"],
         "metrics": metrics,
     }
+    summary.update(fixture_summary(s, 1.0 / scenario.slave.rate))
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary

@@ -29,6 +29,8 @@ file (each uses its part). Its tables and keys, with units and defaults (the def
     rate = 1000              # control rate [Hz] (kind "arm": default 250)
     substep = 1e-4           # plant integration step [s], divides 1/rate ("arm": 5e-4)
     # [master.options]       # station-kind specific keys (teleop.common.arm_station)
+    # [[slave.fixtures]]     # virtual fixtures of the "position" slave (chapter 2,
+                             # teleop.common.control.fixtures)
     [master.operator]        # operator: position regulator with grip impedance
     stiffness = 300.0        # K_h [N/m]
     damping = 10.0           # D_h [Ns/m]
@@ -191,6 +193,9 @@ class StationConfig:
     environment: EnvironmentConfig = field(default_factory=EnvironmentConfig)
     #: station-kind specific options (the ``arm`` kind reads its own keys here)
     options: Mapping[str, Any] = field(default_factory=dict)
+    #: virtual fixtures (``[[slave.fixtures]]``, read by the ``position`` slave; see
+    #: :mod:`teleop.common.control.fixtures`)
+    fixtures: tuple[Mapping[str, Any], ...] = ()
 
     @property
     def period_ns(self) -> int:
@@ -398,7 +403,7 @@ _STATION_DEFAULTS = {
 }
 #: station kinds with their own defaults: the MuJoCo arm runs at the thesis's
 #: T_s = 4 ms (Sec. 4.7) with a 0.5 ms physics step, for both roles
-_KIND_DEFAULTS = {"arm": {"rate": 250, "substep": 5e-4}}
+_KIND_DEFAULTS = {"arm": {"rate": 250, "substep": 5e-4}, "position": {"rate": 250, "substep": 5e-4}}
 
 
 def scenario_from_dict(data: Mapping[str, Any], *, source: str = "",

@@ -24,6 +24,7 @@ from teleop.common.errors import ConfigError
 from teleop.common.station import SlaveStation
 from teleop.slave.arm import ArmSlave
 from teleop.slave.environment import Wall
+from teleop.slave.position import PositionSlave
 
 __all__ = ["IdealSlave", "SLAVE_STATIONS", "make_slave_station"]
 
@@ -87,8 +88,9 @@ class IdealSlave(SlaveStation):
                 "x_ref": list(self.x_ref), "contact": contact}
 
 
-#: station kind -> class (``arm``: the MPSMC-driven 7-DoF arm of :mod:`teleop.slave.arm`)
-SLAVE_STATIONS: dict[str, type[SlaveStation]] = {"ideal": IdealSlave, "arm": ArmSlave}
+#: station kind -> class (``arm``: the MPSMC-driven 7-DoF arm of :mod:`teleop.slave.arm`;
+#: ``position``: the position-controlled arm with virtual fixtures of :mod:`teleop.slave.position`)
+SLAVE_STATIONS: dict[str, type[SlaveStation]] = {"ideal": IdealSlave, "arm": ArmSlave, "position": PositionSlave}
 
 
 def make_slave_station(scenario: Scenario) -> SlaveStation:

@@ -1,0 +1,1 @@
+"""Stability and transparency analyses (Llewellyn, small gain, transparency)."""

@@ -1,0 +1,93 @@
+"""The position-controlled slave of chapter 2 on the Sec. 2.5.1 wall scenario, in lockstep."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from teleop.common.config import load_scenario
+from teleop.common.errors import ConfigError
+from teleop.runner import run_inprocess
+from teleop.slave.position import PositionSlave
+from teleop.summary import fixture_summary
+
+WALL = Path(__file__).resolve().parents[1] / "deploy" / "scenarios" / "sec2_5_1_wall.toml"
+X_WALL = 0.40
+
+
+@pytest.fixture(scope="module")
+def wall_run():
+    sc = load_scenario(WALL, ["scenario.clock=lockstep"])
+    run = run_inprocess(sc)
+    slave = run.slave.recorder
+    return sc, run, {k: slave.columns(k) for k in slave._rows}, run.master.recorder.columns("/master/state")
+
+
+def test_hard_wall_is_never_violated(wall_run) -> None:
+    sc, run, s, _ = wall_run
+    x = s["/position"]["x"][:, 0]  # the measured TCP of the MuJoCo arm
+    assert x.size == 9 * 250
+    assert np.all(x - X_WALL < 1e-4), (x - X_WALL).max()
+    wall = s["/fixture/wall"]
+    assert wall["violation"].max() < 1e-4
+    assert wall["active"].any()
+    assert set(s["/position"]["status"]) == {"ok"}
+    assert s["/position"]["tracking"].max() < 1e-3  # the tight joint loop: an integrator chain
+
+
+def test_slave_decelerates_before_the_wall(wall_run) -> None:
+    _, _, s, _ = wall_run
+    x = s["/position"]["x"][:, 0]
+    v = np.gradient(x, 1.0 / 250)
+    h = X_WALL - x
+    touch = int(np.argmax(h < 5e-4))  # first within 0.5 mm of the wall
+    first = int(np.argmax(s["/fixture/wall"]["active"]))
+    approach = v[:touch]
+    assert approach.max() > 0.1  # it came at more than 10 cm/s ...
+    assert first < touch and v[touch] < 0.2 * approach.max()  # ... and was braking by the wall's row before
+    # the barrier's invariant (barrier.py): the approach speed never exceeds λ h
+    assert np.all(v - 20.0 * h < 2e-3)
+
+
+def test_feedback_only_in_contact(wall_run) -> None:
+    _, _, s, m = wall_run
+    F = np.linalg.norm(s["/slave/state"]["F_e"], axis=1)
+    active = s["/fixture/wall"]["active"] | s["/fixture/joints"]["active"]
+    assert np.all(F[~active] == 0.0)
+    assert np.all(F[active] > 0.0)
+    # rendered at the master through the channel: -k_f F_e^d opposes the push (+x)
+    Ffb = m["F_fb"][:, 0]
+    assert Ffb.max() > 5.0 and Ffb.min() >= 0.0
+    summ = fixture_summary(s, 1 / 250)
+    assert summ["feedback"]["free_motion_max_N"] == 0.0 and summ["feedback"]["contact_mean_N"] > 5.0
+    assert summ["fixtures"]["wall"]["kind"] == "hard" and summ["fixtures"]["wall"]["unit"] == "m"
+    assert summ["fixtures"]["wall"]["max_violation"] < 1e-4 and summ["fixtures"]["wall"]["active_s"] > 3.0
+
+
+def test_felt_stiffness_is_the_controller_gain(wall_run) -> None:
+    """(2.25a): in contact the operator feels Z_m + C, i.e. a stiffness k_p k_f K_s (K_s = 2 Q K_P).
+
+    Two holds at different depths: ΔF_fb / Δx_m = k_p k_f K_s within 3 %.
+    """
+    sc, _, _, m = wall_run
+    t, x, F = m["t"], m["x_m"][:, 0], m["F_fb"][:, 0]
+    a = (t > 3.8) & (t < 4.5)
+    b = (t > 6.3) & (t < 7.0)
+    k = (F[b].mean() - F[a].mean()) / (x[b].mean() - x[a].mean())
+    imp = sc.impedance
+    expected = imp.kp * imp.kf * imp.Ks
+    assert abs(k - expected) < 0.03 * expected, (k, expected)
+
+
+def test_position_slave_config_errors() -> None:
+    with pytest.raises(ConfigError) as exc:
+        PositionSlave(load_scenario(WALL, ["scenario.dof=1", "master.operator.script=press"]))
+    assert exc.value.key == "scenario.dof"
+    with pytest.raises(ConfigError) as exc:
+        PositionSlave(load_scenario(WALL, ["slave.options.speed=2"]))
+    assert exc.value.key == "slave.options.speed"
+    with pytest.raises(ConfigError) as exc:
+        PositionSlave(load_scenario(WALL, ['slave.options.solver="nope"']))
+    assert exc.value.key == "slave.options.solver"
