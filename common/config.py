@@ -403,7 +403,7 @@ _STATION_DEFAULTS = {
 }
 #: station kinds with their own defaults: the MuJoCo arm runs at the thesis's
 #: T_s = 4 ms (Sec. 4.7) with a 0.5 ms physics step, for both roles
-_KIND_DEFAULTS = {"arm": {"rate": 250, "substep": 5e-4}, "position": {"rate": 250, "substep": 5e-4}}
+_KIND_DEFAULTS = {"arm": {"rate": 250, "substep": 5e-4}, "position": {"rate": 250, "substep": 1e-3}}
 
 
 def scenario_from_dict(data: Mapping[str, Any], *, source: str = "",

@@ -51,6 +51,7 @@ from teleop.common.control.fixtures import (
     TwoStageController,
     build_fixtures,
 )
+from teleop.common.control.fixtures.orientation import euler_xyz
 from teleop.common.control.mapping import BubbleMapping
 from teleop.common.errors import ConfigError
 from teleop.common.hqp import available_solvers
@@ -91,14 +92,6 @@ FIXTURE_FIELDS: dict[str, str] = {
     "F": "array",           # its feedback contribution (3,) [N]
 }
 TIMING_FIELDS: dict[str, str] = {"t": "number", "control": "number", "qp": "number", "plant": "number"}
-
-
-def euler_xyz(R: np.ndarray) -> np.ndarray:
-    """XYZ Euler angles (φ, θ, ψ) of R = R_x(φ) R_y(θ) R_z(ψ) [rad]."""
-    theta = float(np.arcsin(np.clip(R[0, 2], -1.0, 1.0)))
-    phi = float(np.arctan2(-R[1, 2], R[2, 2]))
-    psi = float(np.arctan2(-R[0, 1], R[0, 0]))
-    return np.array([phi, theta, psi])
 
 
 @dataclass(frozen=True)
@@ -216,6 +209,8 @@ class PositionSlave(SlaveStation):
         for f in st.fixtures:
             if isinstance(f, Mapping) and isinstance(f.get("frame"), str):
                 frames.add(f["frame"])
+        if opts.camera is not None and isinstance(opts.camera.get("frame"), str):
+            frames.add(opts.camera["frame"])
         try:
             self.robot = RobotModel.panda(extra_frames=sorted(frames - {TCP}))
         except Exception as exc:  # noqa: BLE001 - an unknown frame names its key
@@ -338,3 +333,8 @@ class PositionSlave(SlaveStation):
         if hasattr(self, "_timing"):
             recs.append(("/loop/position", self._timing))
         return recs
+
+    def close(self) -> None:
+        """Closes the camera's renderer, if any."""
+        if self.camera is not None:
+            self.camera.close()
