@@ -212,3 +212,48 @@ def test_bubble_mapping_position_inside_rate_outside() -> None:
         x, v = m(np.array([0.07, 0.0, 0.0]), np.zeros(3), 0.01)
     np.testing.assert_allclose(v[0], 3.0 * 0.02)
     np.testing.assert_allclose(x[0], 2.0 * 0.05 + 99 * 0.01 * 3.0 * 0.02)
+
+
+def test_feature_terms_match_interaction_matrix_and_finite_differences(robot: RobotModel) -> None:
+    from teleop.common.vision import PinholeCamera, interaction_matrix, point_feature_terms
+
+    cam = PinholeCamera()
+    rng = np.random.default_rng(1)
+    q0 = np.array([0.0, 0.5, 0.0, -1.6, 0.0, 2.1, 0.785398])
+    v, a = rng.normal(0, 0.3, 7), rng.normal(0, 1.0, 7)
+    P = np.array([[0.62, 0.03, 0.0], [0.6, -0.03, 0.0], [0.7, 0.05, 0.02]])
+
+    def terms(q, qd):
+        k = robot.compute(q, qd)
+        R, o = k.pose()
+        tw, J, dd = k.velocity(), k.jacobian(), k.jdot_qdot()
+        return point_feature_terms(cam, R, o, tw[:3], tw[3:], J[:3], J[3:], dd[:3], dd[3:], P), k
+
+    (p, pd, A, c, Z), kin = terms(q0, v)
+    at = lambda s: terms(q0 + v * s + 0.5 * a * s * s, v + a * s)[0][0]
+    np.testing.assert_allclose((at(1e-5) - at(-1e-5)) / 2e-5, pd, atol=1e-6)
+    np.testing.assert_allclose((at(1e-4) - 2 * p + at(-1e-4)) / 1e-8, A @ a + c, atol=1e-3 * (1 + np.abs(A @ a + c).max()))
+    # (2.33): ṗ = L J_c^c q̇ with the pixel-scaled interaction matrix (5.2)
+    R, _ = kin.pose()
+    twist_c = np.concatenate([R.T @ kin.velocity()[:3], R.T @ kin.velocity()[3:]])
+    for i in range(P.shape[0]):
+        x, y = cam.normalised(p[i])[0]
+        np.testing.assert_allclose(np.diag([cam.fu, cam.fv]) @ interaction_matrix(x, y, Z[i]) @ twist_c, pd[i],
+                                   atol=1e-9)
+
+
+def test_euler_rates_matrix() -> None:
+    from teleop.common.control.fixtures.orientation import euler_rates_matrix, euler_xyz
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(2)
+    phi, dphi, ddphi = rng.normal(0, 0.5, 3), rng.normal(0, 1, 3), rng.normal(0, 1, 3)
+    R = lambda f: Rotation.from_euler("XYZ", f).as_matrix()
+    np.testing.assert_allclose(euler_xyz(R(phi)), phi, atol=1e-12)
+    E, EdPd = euler_rates_matrix(phi, dphi)
+    h = 1e-6
+    W = (R(phi + h * dphi) @ R(phi - h * dphi).T - np.eye(3)) / (2 * h)
+    np.testing.assert_allclose([W[2, 1], W[0, 2], W[1, 0]], E @ dphi, atol=1e-4)  # O(h |ω|²) of the difference
+    # ω̇ = E Φ̈ + Ė Φ̇
+    w_at = lambda s: euler_rates_matrix(phi + dphi * s + 0.5 * ddphi * s * s)[0] @ (dphi + ddphi * s)
+    np.testing.assert_allclose((w_at(h) - w_at(-h)) / (2 * h), E @ ddphi + EdPd, atol=1e-5)
