@@ -38,7 +38,6 @@ from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from typing import Any
 
-import mujoco
 import numpy as np
 
 from teleop.channel.schemes.base import SlaveReference, SlaveView
@@ -55,8 +54,6 @@ from teleop.common.control.fixtures.orientation import euler_xyz
 from teleop.common.control.mapping import BubbleMapping
 from teleop.common.errors import ConfigError
 from teleop.common.hqp import available_solvers
-from teleop.common.plants.arm import mjcf_from_pinocchio
-from teleop.common.plants.mujoco_plant import MujocoPlant
 from teleop.common.robot_model import RobotModel
 from teleop.common.station import SlaveStation
 from teleop.common.validate import number
@@ -162,6 +159,9 @@ class JointPositionLoop:
     """
 
     def __init__(self, kp: float, kd: float, nv: int) -> None:
+        import mujoco
+
+        self._mulM = mujoco.mj_mulM
         self.kp, self.kd = float(kp), float(kd)
         self.q0 = np.zeros(nv)
         self.v0 = np.zeros(nv)
@@ -177,13 +177,13 @@ class JointPositionLoop:
         """Reference of the period starting at ``t0``: q_r(t0) = q, q̇_r(t0) = v, q̈_r = a."""
         self.t0, self.q0, self.v0, self.a = float(t0), q.copy(), v.copy(), a.copy()
 
-    def apply(self, plant: MujocoPlant, qfrc: np.ndarray) -> None:
+    def apply(self, plant: Any, qfrc: np.ndarray) -> None:
         m, d = plant.model, plant.data
         s = float(d.time) - self.t0
         qr = self.q0 + self.v0 * s + 0.5 * self.a * s * s
         vr = self.v0 + self.a * s
         acc = self.a + self.kp * (qr - d.qpos) + self.kd * (vr - d.qvel)
-        mujoco.mj_mulM(m, d, self._tau, acc)
+        self._mulM(m, d, self._tau, acc)
         qfrc += self._tau + d.qfrc_bias
 
 
@@ -200,6 +200,16 @@ class PositionSlave(SlaveStation):
             raise ConfigError("scenario.dof", f"the position slave teleoperates a 3-D position: needs dof = 3, "
                                               f"got {scenario.scenario.dof}")
         st = scenario.slave
+        cam_table = st.options.get("camera")
+        from teleop.common.arm_view import prepare_offscreen_gl
+
+        # before MuJoCo is first imported: EGL on a headless machine for the render mode
+        prepare_offscreen_gl(isinstance(cam_table, Mapping) and cam_table.get("mode") == "render")
+        import mujoco
+
+        from teleop.common.plants.arm import mjcf_from_pinocchio
+        from teleop.common.plants.mujoco_plant import MujocoPlant
+
         self.dof = 3
         self.dt = dt = st.period_ns * 1e-9
         opts = PositionOptions.from_table(st.options, "slave.options")
