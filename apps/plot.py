@@ -45,9 +45,8 @@ import numpy as np
 from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
-
 from teleop.common.errors import TeleopError
-from teleop.common.mcaplog import read_arrays, read_metadata
+from teleop.common.runtime.mcaplog import read_arrays, read_metadata
 
 __all__ = [
     "PlotError",
@@ -85,7 +84,7 @@ class StationLog:
         path: the MCAP file.
         role: ``"master"`` or ``"slave"``.
         metadata: metadata records, name -> {key: value}.
-        topics: topic -> columns (see :func:`teleop.common.mcaplog.read_topic_arrays`).
+        topics: topic -> columns (see :func:`teleop.common.runtime.mcaplog.read_topic_arrays`).
     """
 
     path: Path
@@ -345,6 +344,16 @@ def plot_logs(
         McapLogError: a file that is not MCAP, or corrupted.
         OSError: a file cannot be read or the image written.
     """
+    return _plot(paths, out, axis=axis, tmin=tmin, tmax=tmax, dpi=dpi, joint=joint)[0]
+
+
+def _plot(paths: Sequence[str | Path], out: str | Path | None = None, *, axis: int = 0,
+          tmin: float | None = None, tmax: float | None = None, dpi: int = 120, joint: int = 3) -> list[Path]:
+    """:func:`plot_logs`, returning every file written: the figure, and for a ``position``
+    slave with fixtures (chapter 2) ``<stem>_fixtures.png`` with Figs. 2.4-2.6
+    (:mod:`teleop.plot_fixtures`)."""
+    from teleop.plot_fixtures import build_fixture_figure, has_fixtures
+
     if not paths:
         raise PlotError("", "no log given")
     logs = [load_log(p) for p in paths]
@@ -352,7 +361,17 @@ def plot_logs(
     target = Path(out) if out is not None else Path(paths[0]).parent / "plot.png"
     target.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(target, dpi=dpi)
-    return target
+    written = [target]
+    slave = next((log for log in logs if log.role == "slave" and has_fixtures(log)), None)
+    if slave is not None:
+        master = next((log for log in logs if log.role == "master"), None)
+        extra = target.with_name(f"{target.stem}_fixtures{target.suffix}")
+        fig2 = build_fixture_figure(slave, master)
+        if tmin is not None or tmax is not None:
+            fig2.axes[-1].set_xlim(tmin, tmax)
+        fig2.savefig(extra, dpi=dpi)
+        written.append(extra)
+    return written
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -374,9 +393,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Runs ``teleop plot``; returns 0, or 2 with one message on stderr on error."""
     try:
-        out = plot_logs(args.logs, args.out, axis=args.axis, tmin=args.tmin, tmax=args.tmax, joint=args.joint)
+        written = _plot(args.logs, args.out, axis=args.axis, tmin=args.tmin, tmax=args.tmax, joint=args.joint)
     except (TeleopError, OSError) as exc:
         print(f"teleop plot: error: {exc}", file=sys.stderr)
         return 2
-    print(out)
+    for out in written:
+        print(out)
     return 0

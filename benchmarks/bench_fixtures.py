@@ -27,9 +27,9 @@ from pathlib import Path
 
 import numpy as np
 
-import teleop.common.qp_backends as qb
+import teleop.common.control.qp_backends as qb
 from teleop.channel.schemes.base import SlaveReference
-from teleop.common.config import load_scenario
+from teleop.common.runtime.scenario import load_scenario
 from teleop.master.operator import make_reference
 from teleop.slave.position import PositionSlave
 

@@ -41,7 +41,7 @@ from typing import Any
 import numpy as np
 
 from teleop.channel.schemes.base import SlaveReference, SlaveView
-from teleop.common.config import Scenario
+from teleop.common.scenario.config import Scenario
 from teleop.common.control.fixtures import (
     CoordinationGains,
     FixtureContext,
@@ -53,9 +53,9 @@ from teleop.common.control.fixtures import (
 from teleop.common.control.fixtures.orientation import euler_xyz
 from teleop.common.control.mapping import BubbleMapping
 from teleop.common.errors import ConfigError
-from teleop.common.hqp import available_solvers
-from teleop.common.robot_model import RobotModel
-from teleop.common.station import SlaveStation
+from teleop.common.control.hqp import available_solvers
+from teleop.common.control.robot_model import RobotModel
+from teleop.common.stations.base import SlaveStation
 from teleop.common.validate import number
 
 __all__ = ["FIXTURE_FIELDS", "JointPositionLoop", "POSITION_FIELDS", "PositionOptions", "PositionSlave",
@@ -153,7 +153,7 @@ class PositionOptions:
 class JointPositionLoop:
     """The drive's tight joint position loop, applied at every physics step.
 
-    A :class:`~teleop.common.plants.mujoco_plant.Environment` of the plant: after
+    A :class:`~teleop.common.sim.plants.mujoco_plant.Environment` of the plant: after
     ``mj_step1`` it adds ``M(q) (q̈_r + K_p e + K_d ė) + h(q, q̇)`` to the generalised
     force, with the reference the quadratic ``q_r(t)`` of the current period.
     """
@@ -201,14 +201,14 @@ class PositionSlave(SlaveStation):
                                               f"got {scenario.scenario.dof}")
         st = scenario.slave
         cam_table = st.options.get("camera")
-        from teleop.common.arm_view import prepare_offscreen_gl
+        from teleop.common.stations.arm_view import prepare_offscreen_gl
 
         # before MuJoCo is first imported: EGL on a headless machine for the render mode
         prepare_offscreen_gl(isinstance(cam_table, Mapping) and cam_table.get("mode") == "render")
         import mujoco
 
-        from teleop.common.plants.arm import mjcf_from_pinocchio
-        from teleop.common.plants.mujoco_plant import MujocoPlant
+        from teleop.common.sim.plants.arm import mjcf_from_pinocchio
+        from teleop.common.sim.plants.mujoco_plant import MujocoPlant
 
         self.dof = 3
         self.dt = dt = st.period_ns * 1e-9
@@ -238,6 +238,10 @@ class PositionSlave(SlaveStation):
 
             self.camera = EyeInHandCamera.from_tables(opts.camera, opts.object, "slave.options", dt,
                                                       scenario.scenario.seed)
+            if self.camera.mode == "render":
+                from teleop.common.sim.camera_render import CameraRenderer
+
+                self.camera.renderer_factory = CameraRenderer
         ctx = FixtureContext(opts.frame, r.lower, r.upper, kin0, self.camera)
         fixtures = build_fixtures(st.fixtures, "slave.fixtures", ctx)
         gains = CoordinationGains.from_impedance(imp.Ms, imp.Ds, imp.Ks)

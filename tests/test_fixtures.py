@@ -19,7 +19,7 @@ from teleop.common.control.fixtures.base import FixtureParams
 from teleop.common.control.fixtures.halfspace import point_terms
 from teleop.common.control.mapping import BubbleMapping
 from teleop.common.errors import ConfigError
-from teleop.common.robot_model import RobotModel
+from teleop.common.control.robot_model import RobotModel
 
 READY = np.array([0.0, -0.785398, 0.0, -2.356194, 0.0, 1.570796, 0.785398])
 TCP = "panda_hand_tcp"

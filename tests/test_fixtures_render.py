@@ -15,7 +15,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = r"""
 import json, numpy as np
-from teleop.common.config import load_scenario
+from teleop.common.runtime.scenario import load_scenario
 from teleop.runner import run_inprocess
 TRACK = "deploy/scenarios/sec2_5_2_tracking.toml"
 WP = "[[0,0,0,0],[0.3,0,0,0],[2.8,0,0.09,0],[3.3,0,0.09,0]]"

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from teleop.common.config import load_scenario
+from teleop.common.runtime.scenario import load_scenario
 from teleop.runner import run_inprocess
 
 TRACKING = Path(__file__).resolve().parents[1] / "deploy" / "scenarios" / "sec2_5_2_tracking.toml"

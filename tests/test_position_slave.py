@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from teleop.common.config import load_scenario
+from teleop.common.runtime.scenario import load_scenario
 from teleop.common.errors import ConfigError
 from teleop.runner import run_inprocess
 from teleop.slave.position import PositionSlave

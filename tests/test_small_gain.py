@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from teleop.common.analysis.small_gain import TeleoperatorModel, small_gain_margin, transmitted_impedance
-from teleop.common.config import load_scenario
+from teleop.common.runtime.scenario import load_scenario
 from teleop.common.errors import AnalysisError
 from teleop.runner import run_inprocess
 

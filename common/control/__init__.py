@@ -1,1 +1,1 @@
-"""Controllers and QPs (the room of ``robot_model``, ``qp_backends``, ``hqp``, ``mpsmc``)."""
+"""Controllers and their QPs: pinocchio robot model, QP backends, the hierarchical QP (2.2)-(2.3), the MPSMC of chapter 3; the virtual fixtures and two-stage controller of chapter 2 (``fixtures``), the master-slave mapping."""

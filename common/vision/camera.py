@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from teleop.common.errors import ConfigError
-from teleop.common.robot_model import Kinematics
+from teleop.common.control.robot_model import Kinematics
 from teleop.common.validate import choice, number
 
 __all__ = ["EyeInHandCamera", "PinholeCamera", "interaction_matrix", "point_feature_terms"]
@@ -142,6 +142,9 @@ class EyeInHandCamera:
         self.mode, self.noise, self.render_rate, self.dt = mode, float(noise), float(render_rate), float(dt)
         self.rng = np.random.default_rng(seed * 16 + 5)
         self.renderer: Any = None
+        #: builds the renderer of the ``render`` mode from the camera (set by the station:
+        #: the simulated scene is not this layer's, see teleop.common.sim.camera_render)
+        self.renderer_factory: Any = None
         self._held: np.ndarray | None = None
         self._next_frame = 0.0
 
@@ -207,9 +210,9 @@ class EyeInHandCamera:
             from .detect import detect_square
 
             if self.renderer is None:
-                from .render import CameraRenderer
-
-                self.renderer = CameraRenderer(self)
+                if self.renderer_factory is None:
+                    raise ConfigError("slave.options.camera.mode", "render mode needs a renderer from the station")
+                self.renderer = self.renderer_factory(self)
             img = self.renderer.render(kin)
             found = detect_square(img, p)
             # between frames the detection is carried along by the arm's own motion
