@@ -18,11 +18,30 @@ X_WALL = 0.40
 
 
 @pytest.fixture(scope="module")
-def wall_run():
+def wall_logs(tmp_path_factory):
+    return tmp_path_factory.mktemp("wall")
+
+
+@pytest.fixture(scope="module")
+def wall_run(wall_logs):
     sc = load_scenario(WALL, ["scenario.clock=lockstep"])
-    run = run_inprocess(sc)
+    run = run_inprocess(sc, log_dir=wall_logs)
     slave = run.slave.recorder
     return sc, run, {k: slave.columns(k) for k in slave._rows}, run.master.recorder.columns("/master/state")
+
+
+def test_logs_summary_and_plot(wall_run, wall_logs) -> None:
+    """The MCAP logs read back give the same summary; ``teleop plot`` adds Figs. 2.4-2.6."""
+    from teleop.common.runtime.mcaplog import read_arrays
+    from teleop.plot import _plot
+
+    _, _, s, _ = wall_run
+    logged = read_arrays(wall_logs / "slave.mcap")
+    assert {"/position", "/fixture/wall", "/fixture/joints"} <= set(logged)
+    assert fixture_summary(logged, 1 / 250) == fixture_summary(s, 1 / 250)
+    written = _plot([wall_logs / "master.mcap", wall_logs / "slave.mcap"], wall_logs / "plot.png")
+    assert [p.name for p in written] == ["plot.png", "plot_fixtures.png"]
+    assert all(p.stat().st_size > 10_000 for p in written)
 
 
 def test_hard_wall_is_never_violated(wall_run) -> None:
