@@ -110,3 +110,19 @@ def test_position_slave_config_errors() -> None:
     with pytest.raises(ConfigError) as exc:
         PositionSlave(load_scenario(WALL, ['slave.options.solver="nope"']))
     assert exc.value.key == "slave.options.solver"
+
+
+def test_bubble_moves_the_slave_beyond_the_scaled_workspace() -> None:
+    """Sec. 2.5.2: the master held outside its bubble drives the slave at a rate."""
+    from teleop.channel.schemes.base import SlaveReference
+
+    sc = load_scenario(WALL, ["slave.options.bubble=[0.02, inf, inf]", "slave.options.bubble_rate=2.0"])
+    st = PositionSlave(sc)
+    z = np.zeros(3)
+    x_m = np.array([-0.03, 0.0, 0.0])  # 1 cm outside the bubble, away from the wall
+    for k in range(250):
+        st.step(k * 0.004, 0.004, SlaveReference(x_m, z, z, z), 0.0)
+    # after 1 s: origin drifted by k_v (|x_m| - r) t = 2 * 0.01 * 1 = 0.02 m beyond k_p r = 0.04 m
+    # (the origin advances after each mapping: 249 periods of drift by the last one)
+    np.testing.assert_allclose(st.x_des - st.p0, [-0.04 - 2.0 * 0.01 * 249 * 0.004, 0.0, 0.0], atol=1e-9)
+    assert st.view().x[0] < -0.05  # and the slave follows
