@@ -15,7 +15,8 @@ Ticks with a binding hard fixture and with a violated soft one are reported apar
 Target (issue 12): step p99 < 1 ms (the slave period is 4 ms). The load average is
 printed: on a shared machine compare figures within one run.
 
-Run:  ``.venv/bin/python benchmarks/bench_fixtures.py [--seconds 16]``
+Run:  ``.venv/bin/python benchmarks/bench_fixtures.py [--seconds 16] [--set K=V ...]``
+(``--set slave.options.posture_damping=0`` drops the third, redundancy level).
 """
 
 from __future__ import annotations
@@ -39,8 +40,9 @@ SCENARIO = Path(__file__).resolve().parents[1] / "deploy" / "scenarios" / "sec2_
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=16.0)
+    ap.add_argument("--set", action="append", default=[], metavar="K=V", help="scenario override")
     args = ap.parse_args()
-    sc = load_scenario(SCENARIO)
+    sc = load_scenario(SCENARIO, args.set)
     st = PositionSlave(sc)
     ref = make_reference(sc.master.operator, sc.slave.environment, 3)
     qb.available_solvers()

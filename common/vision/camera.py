@@ -95,8 +95,9 @@ def point_feature_terms(cam: PinholeCamera, R: np.ndarray, o: np.ndarray, o_dot:
     P = d @ R                                           # rows: R^T d
     Pd = (-o_dot - _cross(w, d)) @ R                    # Ṗ_c
     D = (-a_o + _cross(d, a_w) + 2.0 * _cross(w, o_dot) + _cross(w, _cross(w, d))) @ R
-    # M_i = R^T (-J_o + [d_i]x J_w), (m, 3, nv)
-    M = np.einsum("ij,mjk->mik", Rt, -J_o[None, :, :] + np.einsum("mij,jk->mik", _skews(d), J_w))
+    # M_i = R^T (-J_o + [d_i]x J_w) = R^T (-J_o) + R^T (d_i x J_w columns), (m, 3, nv)
+    dxJ = _cross(d[:, None, :], J_w.T[None, :, :])          # (m, nv, 3): d_i x (J_w e_k)
+    M = (Rt @ -J_o)[None, :, :] + np.einsum("ij,mkj->mik", Rt, dxJ)
     X, Y, Z = P[:, 0], P[:, 1], P[:, 2]
     Xd, Yd, Zd = Pd[:, 0], Pd[:, 1], Pd[:, 2]
     p = np.column_stack([cam.fu * X / Z + cam.ou, cam.fv * Y / Z + cam.ov])
@@ -111,10 +112,14 @@ def point_feature_terms(cam: PinholeCamera, R: np.ndarray, o: np.ndarray, o_dot:
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise cross product of (m, 3) / (3,) arrays (numpy.cross without its overhead)."""
-    a, b = np.broadcast_arrays(np.atleast_2d(a), np.atleast_2d(b))
-    return np.column_stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1], a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
-                            a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]])
+    """Row-wise cross product of (m, 3) and/or (3,) arrays (numpy.cross without its overhead)."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[..., 0] = a1 * b2 - a2 * b1
+    out[..., 1] = a2 * b0 - a0 * b2
+    out[..., 2] = a0 * b1 - a1 * b0
+    return out
 
 
 def _skews(d: np.ndarray) -> np.ndarray:
