@@ -24,6 +24,7 @@ master renders as −k_f F_e^d.
 Options (``[slave.options]``, all optional): ``q0`` (7) [rad], ``frame`` (task frame,
 default ``panda_hand_tcp``), ``joint_gains`` [K_p [1/s²], K_d [1/s]] of the drive loop
 (default [1e4, 200]), ``posture_damping`` [1/s], ``posture_weight``, ``solver``,
+``soft_feedback`` (``"full"`` | ``"hard_term"``, the first term of (2.17) as in Fig. 2.6),
 ``bubble`` (radius per axis [m], default none), ``bubble_rate`` [1/s], ``camera``
 and ``object`` tables (:mod:`teleop.common.vision`).
 
@@ -101,6 +102,7 @@ class PositionOptions:
     posture_damping: float = 10.0
     posture_weight: float = 1e-3
     solver: str = "piqp"
+    soft_feedback: str = "full"
     bubble: tuple[float, ...] = (float("inf"),) * 3
     bubble_rate: float = 2.0
     camera: Mapping[str, Any] | None = None
@@ -131,6 +133,10 @@ class PositionOptions:
         for name in ("posture_damping", "posture_weight", "bubble_rate"):
             if name in table:
                 kw[name] = number(table[name], f"{key}.{name}", lo=0.0)
+        if "soft_feedback" in table:
+            if table["soft_feedback"] not in ("full", "hard_term"):
+                raise ConfigError(f"{key}.soft_feedback", f"must be 'full' or 'hard_term', got {table['soft_feedback']!r}")
+            kw["soft_feedback"] = table["soft_feedback"]
         if "solver" in table:
             if table["solver"] not in available_solvers():
                 raise ConfigError(f"{key}.solver", f"unknown QP solver {table['solver']!r}; "
@@ -246,7 +252,8 @@ class PositionSlave(SlaveStation):
         fixtures = build_fixtures(st.fixtures, "slave.fixtures", ctx)
         gains = CoordinationGains.from_impedance(imp.Ms, imp.Ds, imp.Ks)
         self.controller = TwoStageController(fixtures, gains, opts.frame, posture_damping=opts.posture_damping,
-                                             posture_weight=opts.posture_weight, solver=opts.solver)
+                                             posture_weight=opts.posture_weight, solver=opts.solver,
+                                             soft_feedback=opts.soft_feedback)
         self.mapping = BubbleMapping(imp.kp, np.array(opts.bubble), opts.bubble_rate)
         # plant: the true robot (the same panda) behind the drive's position loop
         xml = mjcf_from_pinocchio(r.pin_model, {SITE: TCP}, timestep=st.substep)

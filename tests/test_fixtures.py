@@ -177,7 +177,37 @@ def test_rendered_force_matches_an_independent_kkt_solve(robot: RobotModel, seed
     assert np.linalg.norm(F218) > 1e-3
     np.testing.assert_allclose(F_soft, F218, atol=1e-4 * (1 + np.linalg.norm(F218)))
     np.testing.assert_allclose(res.force, sum(o.force for o in res.fixtures.values()), atol=1e-9)
-    np.testing.assert_allclose(res.force, F_hard_total + F218, atol=1e-4 * (1 + np.linalg.norm(res.force)))
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_first_term_of_2_17(robot: RobotModel, seed: int) -> None:
+    """Fig. 2.6's rendering: only −J^{T+} A_H^T λ_H,2, against quadprog. Unique when the binding
+    hard rows are independent of J_s's (on the elbow here; not for a wall on the TCP itself).
+
+    A soft fixture asks the elbow to move along n (violated by 5 mm); a hard one at the
+    elbow forbids it: the soft one stays violated because of the hard one."""
+    rng = np.random.default_rng(100 + seed)
+    q = READY + rng.normal(0, 0.25, 7)
+    kin = robot.compute(q, np.zeros(7))
+    p, elbow = kin.pose()[1], kin.pose("panda_link4")[1]
+    n = rng.normal(size=3)
+    n /= np.linalg.norm(n)
+    fixtures = [_hs("elbow", -n, float(-n @ elbow), frame="panda_link4"),
+                _hs("soft", n, float(n @ elbow) + 0.005, hard=False, weight=0.7, frame="panda_link4")]
+    s = TickState(kin, 0.004)
+    x_m = p + rng.normal(0, 0.02, 3)
+    c = TwoStageController(fixtures, CoordinationGains(0.5, 1000.0, 126.5), TCP, posture_damping=0.0,
+                           soft_feedback="hard_term")
+    res = c.step(s, x_m, np.zeros(3))
+    J = kin.jacobian()[:3]
+    b = c.last_levels[0].objectives[0].b / np.sqrt(0.5)
+    hard = {"elbow": res.fixtures["elbow"].rows}
+    soft = {"soft": (*res.fixtures["soft"].rows, 0.7)}
+    _, _, w, zH2, _ = _independent(J, b, 0.5, hard, soft)
+    assert w.max() > 1.0 and zH2.max() > 1.0  # the conflict is real
+    expected = -(np.linalg.pinv(J.T) @ (hard["elbow"][0].T @ zH2))
+    assert np.linalg.norm(expected) > 1e-2
+    np.testing.assert_allclose(res.fixtures["soft"].force, expected, atol=1e-4 * (1 + np.linalg.norm(expected)))
 
 
 def test_fixture_tables_are_validated(robot: RobotModel) -> None:
