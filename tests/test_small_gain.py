@@ -61,3 +61,16 @@ def test_violating_pair_oscillates_satisfying_pair_does_not() -> None:
     v_good, f_good = _contact_oscillation([])
     assert v_bad > 0.02 and f_bad > 1.0       # a sustained oscillation (cm/s, N)
     assert v_good < 1e-3 and f_good < 0.05    # at rest against the wall
+
+
+def test_tune_small_gain_cli(tmp_path, capsys) -> None:
+    from teleop.cli import main
+
+    assert main(["tune", "--small-gain", str(WALL)]) == 0
+    assert "(2.29) |C| < |Z_h + Z_m| for all w: holds" in capsys.readouterr().out
+    bad = tmp_path / "bad.toml"
+    text = WALL.read_text().replace("Dm = 150.0", "Dm = 20.0").replace("stiffness = 1500.0", "stiffness = 300.0")
+    bad.write_text(text)
+    assert main(["tune", "--small-gain", str(bad)]) == 1
+    assert "FAILS" in capsys.readouterr().out
+    assert main(["tune", "--small-gain", str(tmp_path / "missing.toml")]) == 2

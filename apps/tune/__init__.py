@@ -67,7 +67,7 @@ from teleop.common.analysis.llewellyn_tuning import (
     TuningResult,
     tune,
 )
-from teleop.common.errors import AnalysisError
+from teleop.common.errors import AnalysisError, ConfigError
 
 __all__ = ["add_arguments", "run", "load_tuning_toml", "tuning_toml_text"]
 
@@ -92,6 +92,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.epilog = "File format of --check and tuning.toml: see `python -m pydoc teleop.tune`."
     parser.add_argument("--check", metavar="FILE.toml",
                         help="certify the tuning in FILE instead of tuning")
+    parser.add_argument("--small-gain", metavar="SCENARIO.toml",
+                        help="chapter 2: the small-gain condition (2.29)-(2.32) of a scenario's two-stage "
+                             "teleoperator on a rigid fixture (exit 1 if it fails)")
     parser.add_argument("--round-trip-delay", type=float, metavar="S",
                         help="worst-case round-trip delay d1 + d2 [s] (required to tune)")
     parser.add_argument("--kp", type=float, default=1.0, help="position scaling k_p [-] (1)")
@@ -302,12 +305,38 @@ def _check_percent(percent: float) -> None:
         raise AnalysisError("sensitivity", f"sensitivity variation must be in (0, 100) %, got {percent}")
 
 
+def _run_small_gain(args: argparse.Namespace) -> int:
+    from teleop.common.analysis.small_gain import TeleoperatorModel, small_gain_margin
+    from teleop.common.runtime.scenario import load_scenario
+
+    model = TeleoperatorModel.from_scenario(load_scenario(args.small_gain))
+    r = small_gain_margin(model)
+    g = model.kp * model.kf
+    print(f"{args.small_gain}: Z_m = {model.Mm:g} s + {model.Dm:g}, Z_h = {model.Mh:g} s + {model.Dh:g} + "
+          f"{model.Kh:g}/s, k_p k_f C = {g * model.Ds:g} + {g * model.Ks:g}/s")
+    print(f"  (2.29) |C| < |Z_h + Z_m| for all w: {'holds' if r.satisfied else 'FAILS'} "
+          f"(min ratio {r.margin:.3f} at {r.omega_worst:.3g} rad/s)")
+    print(f"  (2.31) K < K_h: {r.low_frequency};  (2.32) D < D_m + D_h: {r.damping_rule}")
+    if args.out:
+        summary = {"command": "small-gain", "file": str(args.small_gain), "satisfied": r.satisfied,
+                   "margin": r.margin, "omega_worst": r.omega_worst, "low_frequency": r.low_frequency,
+                   "damping_rule": r.damping_rule}
+        files = _write_all(Path(args.out), summary, {}, {})
+        print(f"wrote {', '.join(files)} to {args.out}")
+    return 0 if r.satisfied else 1
+
+
 def run(args: argparse.Namespace) -> int:
     """Run ``teleop tune``; returns the exit code (0 ok, 1 unsafe, 2 bad input)."""
     try:
+        if getattr(args, "small_gain", None):
+            return _run_small_gain(args)
         if args.check:
             return _run_check(args)
         return _run_tune(args)
+    except ConfigError as exc:
+        print(f"teleop tune: error: {exc}", file=sys.stderr)
+        return 2
     except AnalysisError as exc:
         option = _OPTIONS.get(exc.parameter)
         hint = f" (option {option})" if option else ""
