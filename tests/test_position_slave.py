@@ -35,7 +35,11 @@ def test_logs_summary_and_plot(wall_run, wall_logs) -> None:
     from teleop.common.runtime.mcaplog import read_arrays
     from teleop.plot import _plot
 
+    from _support import validate_log
+
     _, _, s, _ = wall_run
+    counts = validate_log(wall_logs / "slave.mcap")  # every record against its JSON schema
+    assert counts["/fixture/wall"] == counts["/position"] == counts["/slave/state"] == 9 * 250
     logged = read_arrays(wall_logs / "slave.mcap")
     assert {"/position", "/fixture/wall", "/fixture/joints"} <= set(logged)
     assert fixture_summary(logged, 1 / 250) == fixture_summary(s, 1 / 250)
