@@ -35,6 +35,7 @@ reference, TCP, Euler angles, QP status), one ``/fixture/<name>`` per fixture
 
 from __future__ import annotations
 
+import time
 from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from typing import Any
@@ -53,7 +54,7 @@ from teleop.common.control.fixtures import (
 )
 from teleop.common.control.fixtures.orientation import euler_xyz
 from teleop.common.control.mapping import BubbleMapping
-from teleop.common.errors import ConfigError
+from teleop.common.errors import ConfigError, ModelError
 from teleop.common.control.hqp import available_solvers
 from teleop.common.control.robot_model import RobotModel
 from teleop.common.stations.base import SlaveStation
@@ -229,7 +230,7 @@ class PositionSlave(SlaveStation):
             frames.add(opts.camera["frame"])
         try:
             self.robot = RobotModel.panda(extra_frames=sorted(frames - {TCP}))
-        except Exception as exc:  # noqa: BLE001 - an unknown frame names its key
+        except ModelError as exc:  # an unknown frame of a fixture or the camera
             raise ConfigError("slave.fixtures", str(exc)) from exc
         r = self.robot
         q0 = np.array(opts.q0, dtype=float)
@@ -300,19 +301,17 @@ class PositionSlave(SlaveStation):
         return s
 
     def step(self, t: float, dt: float, ref: SlaveReference, extra_damping: float) -> None:
-        import time as _time
-
-        c0 = _time.perf_counter()
+        c0 = time.perf_counter()
         x_d, v_d = self.mapping(np.asarray(ref.x_md, dtype=float), np.asarray(ref.v_md, dtype=float), dt)
         self.x_des = self.p0 + x_d
         s = self._tick_state(t, self.q_ref, self.qd_ref)
         res = self.controller.step(s, self.x_des, v_d, extra_damping)
         self.last = res
         a = res.qdd
-        c1 = _time.perf_counter()
+        c1 = time.perf_counter()
         self.loop.set(self.plant.time, self.q_ref, self.qd_ref, a)
         self.plant.step(np.zeros(7))
-        c2 = _time.perf_counter()
+        c2 = time.perf_counter()
         self.q_ref = self.q_ref + self.qd_ref * dt + 0.5 * a * dt * dt
         self.qd_ref = self.qd_ref + a * dt
         self.t = t + dt

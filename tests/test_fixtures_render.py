@@ -10,7 +10,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = r"""
@@ -46,8 +45,6 @@ def test_render_mode_keeps_the_band_with_detection_noise() -> None:
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY", "MUJOCO_GL")}
     out = subprocess.run([sys.executable, "-c", SCRIPT], cwd=ROOT, env=env, capture_output=True, text=True,
                          timeout=300)
-    if out.returncode != 0 and "EGL" in out.stderr and "mujoco" in out.stderr.lower():
-        pytest.fail(f"offscreen rendering unavailable: {out.stderr[-500:]}")
     assert out.returncode == 0, out.stderr[-2000:]
     r = json.loads(out.stdout.strip().splitlines()[-1])
     assert r["gl"] == "egl"  # chosen by the station on a headless machine

@@ -114,6 +114,12 @@ def test_position_slave_config_errors() -> None:
     with pytest.raises(ConfigError) as exc:
         PositionSlave(load_scenario(WALL, ['slave.options.solver="nope"']))
     assert exc.value.key == "slave.options.solver"
+    with pytest.raises(ConfigError) as exc:
+        PositionSlave(load_scenario(WALL, ['slave.fixtures=[{name="w", kind="halfspace", frame="nope", axis="x", min=0}]']))
+    assert exc.value.key == "slave.fixtures" and "nope" in str(exc.value)
+    with pytest.raises(ConfigError) as exc:
+        PositionSlave(load_scenario(WALL, ['slave.fixtures=[{name="fov", kind="image_band", lower=[0, 0], upper=[1, 1]}]']))
+    assert exc.value.key == "slave.fixtures[0].kind"  # a band needs a camera
 
 
 def test_bubble_moves_the_slave_beyond_the_scaled_workspace() -> None:
