@@ -102,7 +102,8 @@ class StationNode:
         # The codec's position bound is loose: the sanity check names the workspace.
         self.codec = MessageCodec(dof=dof, send_type=send_type, recv_type=recv_type,
                                   send_extra=send_extra, recv_extra=recv_extra,
-                                  limits={"position": 10.0 * safe.workspace, "velocity": safe.velocity,
+                                  limits={"position": 10.0 * safe.workspace * max(1.0, sc.impedance.kp),
+                                          "velocity": safe.velocity * max(1.0, sc.impedance.kp),
                                           "force": safe.force}, run_id=run_id)
         direction = f"{peer_of(role)}_to_{role}"
         dcfg = getattr(sc.channel, direction)
@@ -125,9 +126,11 @@ class StationNode:
         self.recorder = Recorder(log, memory, topics)
         lead, lag = safe.lead_ns(sc), safe.lag_ns(sc)
         peer_steps = int(round(sc.scenario.duration * 1e9)) // peer_cfg.period_ns
+        # the workspace and speed limit are the master's; the slave's positions are kp times those
+        scale = sc.impedance.kp if role == "master" else 1.0
         sanity = Sanity(position="x_s" if role == "master" else "x_m", peer_period_ns=peer_cfg.period_ns,
-                        peer_steps=peer_steps, lead_ns=lead, lag_ns=lag, workspace=safe.workspace,
-                        velocity=safe.velocity, dof=dof)
+                        peer_steps=peer_steps, lead_ns=lead, lag_ns=lag, workspace=scale * safe.workspace,
+                        velocity=scale * safe.velocity, dof=dof)
         self.link = Link(self.codec, delay, loss, schedule=schedule,  # type: ignore[arg-type]
                          check=self.port.check, on_event=self._on_channel_event, sanity=sanity,
                          seen_cap=2 * (lead + lag) // peer_cfg.period_ns + 64)
@@ -143,7 +146,7 @@ class StationNode:
         self._hold: SlaveReference | None = None
         self._last_ref: SlaveReference | None = None
         self._yield: SlaveReference | None = None
-        self._x_lim = safe.workspace / sc.impedance.kp  # reference bound, in master units
+        self._x_lim = safe.workspace  # reference bound, in master units (the slave's: kp times)
         self._clamping = False
         env = sc.slave.environment
         #: the slave's safe speed: an impact at v on a wall of stiffness Ke peaks near
@@ -250,8 +253,9 @@ class StationNode:
         self.recorder.write("/safety", t_ns, {"t": t_ns * 1e-9, "event": event, "value": value})
 
     def _clamp_rendered(self, F: np.ndarray, t_ns: int) -> np.ndarray:
-        """The master's rendered force, clamped to the device limit ``[master] max_force``."""
-        limit = self.safety.master_force
+        """The force the master renders (``k_f F``), clamped to the device limit
+        ``[master] max_force``."""
+        limit = self.safety.master_force / self.scenario.impedance.kf
         peak = max(abs(f) for f in F.tolist())
         if peak <= limit:
             self._clamping = False

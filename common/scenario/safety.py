@@ -5,7 +5,8 @@ limits come from ``[limits]`` and the stations' ``max_force``; a ``[limits]`` va
 of 0 (the default) is *derived* from the scenario:
 
 - ``workspace``: half-width of the box around the start pose (every station's
-  positions start at 0) = 1.5 x the operator's reach + 5 cm. The reach is the
+  positions start at 0), in master coordinates (the slave's box is ``kp`` times it)
+  = 1.5 x the operator's reach + 5 cm. The reach is the
   largest ``|x_r|`` of the operator's script: ``press`` goes to the wall (0.1 m
   without one) plus ``depth``, ``waypoints`` to its largest coordinate, ``free``
   swings 5 cm. Default scenario: 1.5 x 0.2 + 0.05 = 0.35 m.
@@ -26,11 +27,15 @@ reaching a wall of stiffness Ke at speed v peaks near ``v sqrt(Ke Ms)`` (the und
 contact oscillation), so with ``v`` the operator's peak speed times ``kp``::
 
     impact      = 1.5 v sqrt(Ke Ms)                       (0 without a wall)
-    slave_force = max(15 N, impact)
+    static      = kp b / (1 / Ks + kp kf / K_h)           (the hold force, springs in series)
+    slave_force = max(15 N, impact, 1.5 static)
     master_force = max(20 N, 1.33 kf slave_force)
 
-Default scenario: impact 13 N, so 15 N and 20 N (a genuine run peaks at 7.4 N); the
-6e5 N/m wall of Fig. 4.5: 130 N and 173 N (its unfiltered loop reaches 476 N).
+with ``b`` how far the operator's reference goes past the wall (its whole reach when
+the scenario has no wall: virtual fixtures may stop it anywhere). Default scenario:
+impact 13 N, hold 3.5 N, so 15 N and 20 N (a genuine run peaks at 7.4 N); the 6e5 N/m
+wall of Fig. 4.5: 130 N and 173 N (its unfiltered loop reaches 476 N); the fixture
+wall of Sec. 2.5.1: 126 N and 84 N (genuine 25 N and 10 N).
 
 Clock windows (:class:`SafetyLimits.lead_ns` / ``lag_ns``): a received stamp may be
 ahead of the receiver's clock by at most ``clock_skew`` (plus a period of each side in
@@ -110,9 +115,15 @@ def safety_limits(sc: Scenario) -> SafetyLimits:
     velocity = lim.velocity or 10.0 * speed + 1.0
     env, imp = sc.slave.environment, sc.impedance
     impact = 0.0
+    beyond = reach  # how far the reference goes past the obstacle (none known: past the start)
     if env.kind == "wall":
         impact = 1.5 * speed * imp.kp * math.sqrt(env.stiffness * imp.Ms)
-    sf = sc.slave.max_force or max(15.0, impact)
+        beyond = max(0.0, reach - abs(env.position) / imp.kp)
+    op = sc.master.operator
+    static = 0.0
+    if imp.Ks > 0 and op.stiffness > 0:
+        static = imp.kp * beyond / (1.0 / imp.Ks + imp.kp * imp.kf / op.stiffness)
+    sf = sc.slave.max_force or max(15.0, impact, 1.5 * static)
     mf = sc.master.max_force or max(20.0, 1.33 * imp.kf * sf)
     force = lim.force or 10.0 * max(mf, sf)
     return SafetyLimits(workspace, velocity, force, mf, sf, lim.clock_skew, lim.max_latency)
