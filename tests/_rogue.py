@@ -150,8 +150,9 @@ def main() -> None:
     p.add_argument("--previous", help="msgpack file {'master': [bytes], 'slave': [bytes]} of a previous run")
     p.add_argument("--limits", default="{}", help="JSON: workspace, velocity, force of the scenario")
     p.add_argument("--periods", default='{"master": 0.001, "slave": 0.004}')
-    p.add_argument("--pause", type=float, default=0.4, help="quiet time after each class [s]")
+    p.add_argument("--pause", type=float, default=0.3, help="quiet time after each class [s]")
     p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--rate", type=float, default=0.0, help="packets per second and key (0: as fast as it can)")
     args = p.parse_args()
 
     import socket
@@ -222,6 +223,10 @@ def main() -> None:
                                        for role in keys}
             start = time.monotonic() - t0
             for i in range(args.per_class):
+                if args.rate > 0 and i % 100 == 0:  # paced: a burst of 100, then wait for the schedule
+                    due = t0 + start + i / args.rate
+                    while time.monotonic() < due:
+                        time.sleep(0.0005)
                 j = i % chunk if cls == "forged" else i
                 for role in keys:
                     pubs[role].put(batch[role][j])

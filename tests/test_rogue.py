@@ -52,7 +52,7 @@ def test_rogue_process_cannot_crash_lock_out_or_steer_a_real_run(tmp_path: Path)
     limits = {"workspace": safe.workspace, "velocity": safe.velocity, "force": safe.force}
     rogue = subprocess.Popen(
         [sys.executable, str(ROGUE), "--port", str(port), "--prefix", prefix, "--per-class", str(PER_CLASS),
-         "--previous", str(previous), "--limits", json.dumps(limits)],
+         "--previous", str(previous), "--limits", json.dumps(limits), "--rate", "25000"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=dict(os.environ, PYTHONUNBUFFERED="1"))
     out = tmp_path / "run"
     try:
