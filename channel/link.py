@@ -40,6 +40,7 @@ the time-varying model when a scenario means "variable delay".
 from __future__ import annotations
 
 import heapq
+import logging
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -51,6 +52,8 @@ from teleop.common.errors import MessageError
 from teleop.common.wire.messages import Message, MessageCodec
 
 __all__ = ["Link", "LinkStats"]
+
+_log = logging.getLogger(__name__)
 
 #: Most rejections logged per reason and second (the rest are only counted).
 REJECT_LOG_PER_S = 200
@@ -172,6 +175,8 @@ class Link:
             self._reject(arrival_ns, exc.reason, str(exc))  # str(exc) starts with the reason
             return None
         except Exception as exc:  # a bug must not let a packet crash the station
+            if self.stats.rejected_by_reason.get("error", 0) < 5:
+                _log.warning("a packet raised in the receive path (counted as 'error')", exc_info=True)
             self._reject(arrival_ns, "error", f"error: {type(exc).__name__}: {str(exc)[:80]}")
             return None
         if sanity is not None:
