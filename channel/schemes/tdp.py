@@ -69,7 +69,12 @@ it in ``E_diss``:
 
 - master (velocity in, force out): the force fed back is scaled,
   ``F_e^d <- (1 - alpha) F_e^d``, with the smallest ``alpha`` in [0, 1] that keeps
-  ``W_m >= 0`` (a root of the step's power, quadratic in alpha through v_m);
+  ``W_m >= 0`` (the largest feasible scaling ``g = 1 - alpha``: a root of the step's
+  power, quadratic in g through v_m; with an empty observer and a still master
+  holding a contact both 0 and a root just below 1 qualify, and the root is taken, so
+  the operator feels the contact). ``E_diss`` books the power of the removed force
+  against the master's motion, ``-alpha k_f F_e^d . v_m`` (>= 0 when the controller
+  acts): a still master costs nothing, however long it holds;
 - slave (force in, motion out): the reference is slowed along the force (parallel
   passivity controller), ``x_m^d' <- x_m^d' - b F_e`` with the smallest ``b >= 0``
   that keeps ``W_s >= 0``; logged as ``beta``, the fraction of the reference motion
@@ -293,15 +298,24 @@ def _smallest_positive_root(c2: float, c1: float, need: float) -> float:
 
 
 def _crossing(q2: float, q1: float, slack: float) -> float:
-    """The root in [0, 1] of ``q2 l^2 + q1 l + slack`` when ``slack >= 0`` and
-    ``q2 + q1 + slack < 0`` (non-negative at 0, negative at 1: exactly one root)."""
+    """The largest ``l`` in [0, 1] with ``q2 l^2 + q1 l + slack >= 0``, when ``slack >= 0``
+    and ``q2 + q1 + slack < 0`` (non-negative at 0, negative at 1).
+
+    The feasible set is an interval from 0: for a concave step power (``q2 < 0``) it
+    ends at the larger root, for a convex one at the smaller. Taking the *largest*
+    feasible scaling matters when the observer is empty and the unscaled step power
+    a hair below zero (a still master holding a balanced contact): then both 0 and a
+    root just below 1 are roots, and 0 would cut the whole force feedback.
+    """
     if q2 == 0.0:
         return min(1.0, max(0.0, -slack / q1))
     disc = math.sqrt(max(q1 * q1 - 4.0 * q2 * slack, 0.0))
     den = -q1 + disc if q1 <= 0.0 else -q1 - disc  # both roots, cancellation-free
     roots = (2.0 * slack / den if den != 0.0 else math.inf, den / (2.0 * q2))
     inside = [r for r in roots if 0.0 <= r <= 1.0]
-    return min(inside) if inside else 0.0
+    if not inside:
+        return 0.0
+    return max(inside) if q2 < 0.0 else min(inside)
 
 
 class TdpMasterPort(_LedgerPort, MasterPort):
@@ -322,6 +336,8 @@ class TdpMasterPort(_LedgerPort, MasterPort):
         self._Dl = params.Dm if params.local_dissipation else 0.0
         self._zero = np.zeros(dof)
         self.alpha = 0.0
+        self._u = np.zeros(dof)  # the step's free mean velocity, set by power()
+        self._s = 0.0
 
     def __repr__(self) -> str:
         return f"TdpMasterPort({self.ledger!r})"
@@ -333,6 +349,7 @@ class TdpMasterPort(_LedgerPort, MasterPort):
         # mean velocity over the step under feedback g F: v_m = u - s g F
         u = view.v + (0.5 * dt / p.Mm) * (view.F_h - p.Dm * view.v - p.Km * view.x)
         s = 0.5 * dt * kf / p.Mm
+        self._u, self._s = u, s
         F2 = float(F @ F)
         return s * F2 * (Dl * s - kf), float(F @ u) * (kf - 2.0 * Dl * s), Dl * float(u @ u)
 
@@ -355,7 +372,11 @@ class TdpMasterPort(_LedgerPort, MasterPort):
         P = (q2 * g + q1) * g + q0
         led.book(P, dt)
         if g < 1.0:
-            led.E_diss += max(P - P1, 0.0) * dt
+            # what the controller really takes out: the power of the force it removed,
+            # (1 - g) k_f F_e^d, against the master's motion v_m(g) over the step (zero
+            # while a still master holds a contact; not the counterfactual P(1) - P(g))
+            v = self._u - self._s * g * F
+            led.E_diss += max(-(1.0 - g) * self.p.kf * float(F @ v), 0.0) * dt
         self.alpha = 1.0 - g
         return F if g == 1.0 else g * F
 
