@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 #: sub-command name -> (module under ``teleop``, one-line help)
@@ -42,7 +43,17 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     module = importlib.import_module(COMMANDS[args.command][0])
-    return int(module.run(args) or 0)
+    try:
+        rc = int(module.run(args) or 0)
+        sys.stdout.flush()
+    except BrokenPipeError:
+        # the reader closed the pipe early (``teleop matrix --list | head``): not an
+        # error; point stdout at devnull so that the interpreter's final flush is quiet
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+        return 0
+    return rc
 
 
 if __name__ == "__main__":

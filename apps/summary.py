@@ -50,10 +50,10 @@ def summarize_run(scenario: Scenario, out_dir: str | Path) -> dict[str, Any]:
         "packets": {
             "master_to_slave": {"sent": reports["master"]["channel"]["sent"],
                                 **{k: reports["slave"]["channel"][k] for k in
-                                   ("received", "delivered", "dropped", "rejected", "duplicate", "overtaken")}},
+                                   ("received", "delivered", "dropped", "superseded", "rejected", "duplicate", "overtaken")}},
             "slave_to_master": {"sent": reports["slave"]["channel"]["sent"],
                                 **{k: reports["master"]["channel"][k] for k in
-                                   ("received", "delivered", "dropped", "rejected", "duplicate", "overtaken")}},
+                                   ("received", "delivered", "dropped", "superseded", "rejected", "duplicate", "overtaken")}},
         },
         "delay": {"master_to_slave": delay_stats(s["/channel/rx"]),
                   "slave_to_master": delay_stats(m["/channel/rx"])},

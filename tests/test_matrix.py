@@ -313,3 +313,61 @@ def test_default_matrix_is_valid() -> None:
     assert {c.scenario.scenario.duration for c in m.cells} == {10.0}
     ke = sorted({c.scenario.slave.environment.stiffness for c in m.cells})
     assert ke == [600.0, 6000.0, 6e5]
+
+
+# ---------------------------------------------------------------------------------------
+# Issue 11: honest metrics, a report that explains.
+
+def test_cell_shorter_than_the_operator_script_is_not_stable(tmp_path) -> None:
+    """A 3 s cell of a press that releases at 3.5 s has no hold window: its hold
+    metrics are n/a, `stable` is n/a and not counted stable, `stable = true` is
+    violated, and report.md says why; the packet counts carry their denominators."""
+    p = tmp_path / "short.toml"
+    p.write_text(SMALL.read_text().replace("duration = 4.5", "duration = 3.0", 1)
+                 + '\n[[expect]]\nwhere = { scheme = "llewellyn" }\nstable = true\n')
+    m = load_matrix(p)
+    m.cells = [c for c in m.cells if c.label == "llewellyn__d50__Ke600"]
+    m.cells = [type(c)(0, c.label, c.axes, c.data, c.scenario) for c in m.cells]
+    payload = run_matrix(m, tmp_path / "out", n_jobs=1, progress=False)
+    row = payload["cells"][0]
+    assert row["status"] == "ok" and row["finite"] is True
+    assert row["stable"] is None
+    for key in ("contact_losses", "force_envelope", "hold_force_mean", "fidelity_hold", "drift"):
+        assert row[key] is None, key
+    assert payload["exit"] == 1  # the expectation is violated, not met
+    report = (tmp_path / "out" / "report.md").read_text()
+    assert "stable in 0/1" in report and "no hold window" in report
+    assert "## Why cells failed" in report
+    # the same scenario over its whole script is stable, with its hold metrics
+    full = load_matrix(SMALL)
+    job = _job(full, "llewellyn__d50__Ke600")
+    ok = run_cell(job)
+    assert ok["stable"] is True and ok["fidelity_hold"] == pytest.approx(1.0, abs=0.05)
+    # packets: what was sent, what arrived and what became of it
+    for tag in ("m2s", "s2m"):
+        sent, got = ok[f"sent_{tag}"], ok[f"received_{tag}"]
+        assert 0 <= sent - got <= 60  # no loss on this cell; the last 50 ms still in flight
+        assert ok[f"delivered_{tag}"] + ok[f"superseded_{tag}"] + ok[f"dropped_{tag}"] <= got
+    assert ok["superseded_m2s"] > 0  # 1 kHz master into a 250 Hz slave: most are superseded
+
+
+def test_failure_reasons_name_the_metrics() -> None:
+    from teleop.matrix.report import failure_reasons
+
+    row = {"stable": False, "finite": True, "contact_losses": 7, "force_envelope": 2.5,
+           "hold_force_mean": 3.1, "max_contact_force": 80.0, "watchdog_trips": 2,
+           "energy_min": -1.5, "fidelity_hold": 0.4}
+    text = "; ".join(failure_reasons(row))
+    for words in ("7 contact loss", "force envelope 2.5 >= 0.5", "2 watchdog trip", "-1.5 J", "hold fidelity 0.4"):
+        assert words in text, (words, text)
+    assert failure_reasons({**row, "stable": True, "contact_losses": 0, "force_envelope": 0.01}) == []
+
+
+def test_list_into_a_closed_pipe_is_not_an_error() -> None:
+    import subprocess
+    import sys
+
+    cmd = f'"{sys.executable}" -m teleop.cli matrix "{SMALL}" --list | true'
+    res = subprocess.run(["bash", "-o", "pipefail", "-c", cmd], capture_output=True, text=True, timeout=120)
+    assert "BrokenPipeError" not in res.stderr and "Traceback" not in res.stderr, res.stderr
+    assert res.returncode == 0

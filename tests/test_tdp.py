@@ -288,7 +288,8 @@ def test_tdp_renders_the_held_contact(seed: int, wall: tuple[str, str]) -> None:
     observer may get), not zero; the observers stay >= 0 and a still master costs
     no dissipation. Measured hold fidelity (mean F_fb / mean F_e, 3.5-7 s): 0.345,
     0.200 at Ke = 6000 and 0.068, 0.007 at 6e5 (seeds 1, 2); below the issue's
-    0.5 target, see docs/schemes.md. Before the fix it was 0.000 in all four."""
+    0.5 target (see the "Hold" note in teleop.channel.schemes.tdp). Before the fix
+    it was 0.000 in all four."""
     r = _run(f"slave.environment.stiffness={wall[0]}", f"slave.environment.damping={wall[1]}",
              "scheme.name=tdp", f"scenario.seed={seed}")
     m = r.master.recorder.columns("/master/state")

@@ -301,6 +301,10 @@ def run_matrix(matrix: Matrix, out: Path, *, transport: str = "inproc", n_jobs: 
     return payload
 
 
+def _fmt(x: Any) -> str:
+    return "n/a" if x is None else f"{x:.4f}"
+
+
 def _compare(row: Mapping[str, Any], old: Mapping[str, Any]) -> list[str]:
     """Deterministic columns where a rerun differs from the recorded row."""
     import math
@@ -338,7 +342,7 @@ def _rerun(matrix: Matrix, out: Path, args: argparse.Namespace, n_jobs: int) -> 
             print(row.get("traceback", ""), file=sys.stderr)
             continue
         print(f"  stable {row['stable']}, certified {row['certified']}, max F {row['max_contact_force']:.3f} N, "
-              f"fidelity {row['force_fidelity']:.4f}, dropped {row['dropped']}, rejected {row['rejected']}, "
+              f"fidelity {_fmt(row['fidelity_hold'])}, dropped {row['dropped']}, rejected {row['rejected']}, "
               f"wall {row['wall_s']:.2f} s; logs in {job.log_dir}/")
         if row["cell"] in old:
             diff = _compare(jsonable(row), old[row["cell"]])

@@ -27,19 +27,25 @@ Row columns (:data:`COLUMNS`, after ``cell`` and one column per axis), each defi
   (4.20)-(4.30)); empty (n/a) for a scheme without one. Cells run with
   ``scenario.allow_unstable = true`` so uncertified tunings are measured too.
 - ``stable`` and ``finite``, ``contact_losses``, ``force_envelope``,
-  ``hold_force_mean`` [N], ``force_fidelity``, ``max_contact_force`` [N],
-  ``rms_contact_force`` [N], ``free_motion_tracking_rms`` [m], ``drift`` [m],
-  ``energy_min``, ``energy_final`` [J]: as defined in :mod:`teleop.common.analysis.metrics`
+  ``hold_force_mean`` [N], ``fidelity_hold`` (also as ``force_fidelity``),
+  ``max_contact_force`` [N], ``rms_contact_force`` [N], ``free_motion_tracking_rms``
+  [m], ``drift`` [m], ``energy_min``, ``energy_final`` [J]: as defined in
+  :mod:`teleop.common.analysis.metrics`, on windows derived from the operator script
   (stable: every value finite, no contact loss in the hold window and a force
-  envelope below :data:`~teleop.common.analysis.metrics.ENVELOPE_LIMIT`; force fidelity:
-  mean |F_fb| / mean |F_e| in the hold window).
+  envelope below :data:`~teleop.common.analysis.metrics.ENVELOPE_LIMIT`; hold
+  fidelity, the master-side criterion: mean |F_fb| / mean |F_e| in the hold
+  window). A metric whose window the run does not cover is empty (n/a): a cell
+  shorter than its operator script has no hold metrics and ``stable`` n/a, which
+  the report does not count as stable and which violates ``stable = true``.
 - ``dissipation`` [J]: energy the passivity controllers dissipated over the run
   (:func:`teleop.common.analysis.metrics.dissipated_energy`); empty (n/a) for a scheme
   without a passivity controller.
-- ``delivered_m2s``, ``dropped_m2s``, ``rejected_m2s`` and the ``_s2m`` ones:
-  packets of each direction delivered to the station, dropped by the loss model and
-  rejected by validation (as counted by the receiver); ``dropped`` and ``rejected``
-  are the sums of both directions; ``watchdog_trips`` of both stations.
+- ``sent_m2s``, ``received_m2s``, ``delivered_m2s``, ``dropped_m2s``,
+  ``superseded_m2s``, ``rejected_m2s`` and the ``_s2m`` ones: packets of each
+  direction sent by its sender, and as counted by its receiver: received, delivered
+  to the station, dropped by the loss model, superseded (due, but a newer one was
+  delivered in the same step) and rejected by validation. ``dropped`` and
+  ``rejected`` are the sums of both directions; ``watchdog_trips`` of both stations.
 - ``deadline_misses``: steps of both stations that ended after their period (0 in
   lockstep, where simulated time waits for the computation).
 - ``wall_s`` [s]: wall time of the cell (run plus metrics; for ``zenoh`` the two
@@ -111,25 +117,30 @@ COLUMNS: tuple[Column, ...] = (
     Column("delay_rt_max", "float", "s", "round-trip delay upper bound (sum of both directions)"),
     Column("loss_rate", "float", "", "mean expected loss rate of the two directions"),
     Column("certified", "bool", "", "scheme's start-up certificate holds (n/a: none)"),
-    Column("stable", "bool", "", "finite, no contact loss, force envelope below the limit"),
+    Column("stable", "bool", "", "finite, no contact loss, force envelope below the limit "
+           "(n/a: no hold window, not counted stable)"),
     Column("finite", "bool", "", "every logged position and force finite"),
     Column("contact_losses", "int", "", "contact -> free transitions in the hold window"),
     Column("force_envelope", "float", "", "(max - min) / mean F_e in the hold window"),
     Column("hold_force_mean", "float", "N", "mean F_e in the hold window"),
-    Column("force_fidelity", "float", "", "mean |F_fb| / mean |F_e| in the hold window"),
+    Column("fidelity_hold", "float", "", "master side: mean |F_fb| / mean |F_e| in the hold window"),
+    Column("force_fidelity", "float", "", "the same as fidelity_hold (older name)"),
     Column("max_contact_force", "float", "N", "max |F_e| over the run"),
     Column("rms_contact_force", "float", "N", "RMS F_e while in contact"),
     Column("free_motion_tracking_rms", "float", "m", "RMS x_s - k_p x_m^d out of contact"),
-    Column("drift", "float", "m", "mean |x_s - k_p x_m| over the last 0.5 s"),
+    Column("drift", "float", "m", "mean |x_s - k_p x_m| after the release (n/a: run ends first)"),
     Column("energy_min", "float", "J", "minimum of the total energy (4.38)"),
     Column("energy_final", "float", "J", "final total energy (4.38)"),
     Column("dissipation", "float", "J", "energy dissipated by passivity controllers (n/a: none)"),
-    Column("delivered_m2s", "int", "", "master->slave packets delivered"),
-    Column("dropped_m2s", "int", "", "master->slave packets dropped by the loss model"),
-    Column("rejected_m2s", "int", "", "master->slave packets rejected by validation"),
-    Column("delivered_s2m", "int", "", "slave->master packets delivered"),
-    Column("dropped_s2m", "int", "", "slave->master packets dropped by the loss model"),
-    Column("rejected_s2m", "int", "", "slave->master packets rejected by validation"),
+    *(c for tag, way in (("m2s", "master->slave"), ("s2m", "slave->master")) for c in (
+        Column(f"sent_{tag}", "int", "", f"{way} packets sent"),
+        Column(f"received_{tag}", "int", "", f"{way} packets that reached the receiver (the last "
+               "ones in flight at the end depend on the transport)", deterministic=False),
+        Column(f"delivered_{tag}", "int", "", f"{way} packets delivered"),
+        Column(f"dropped_{tag}", "int", "", f"{way} packets dropped by the loss model"),
+        Column(f"superseded_{tag}", "int", "", f"{way} packets due but overtaken by a newer one"),
+        Column(f"rejected_{tag}", "int", "", f"{way} packets rejected by validation"),
+    )),
     Column("dropped", "int", "", "packets dropped, both directions"),
     Column("rejected", "int", "", "packets rejected, both directions"),
     Column("watchdog_trips", "int", "", "watchdog trips, both stations"),
@@ -296,15 +307,16 @@ def _build_row(job: CellJob, sc: Scenario, master: Mapping[str, np.ndarray],
     row.update(_cell_info(sc))
     row["certified"] = None if certificate is None else bool(certificate.ok)
     for name in ("stable", "finite", "contact_losses", "force_envelope", "hold_force_mean",
-                 "force_fidelity", "max_contact_force", "rms_contact_force",
+                 "fidelity_hold", "force_fidelity", "max_contact_force", "rms_contact_force",
                  "free_motion_tracking_rms", "drift", "energy_min", "energy_final"):
         row[name] = m[name]
     row["dissipation"] = dissipated_energy(scheme_cols, diss_fields)
     for role, tag in _INCOMING.items():
         c = counters[role]
-        row[f"delivered_{tag}"] = int(c["delivered"])
-        row[f"dropped_{tag}"] = int(c["dropped"])
-        row[f"rejected_{tag}"] = int(c["rejected"])
+        peer = counters["slave" if role == "master" else "master"]
+        row[f"sent_{tag}"] = int(peer["sent"])
+        for key in ("received", "delivered", "dropped", "superseded", "rejected"):
+            row[f"{key}_{tag}"] = int(c[key])
     row["dropped"] = row["dropped_m2s"] + row["dropped_s2m"]
     row["rejected"] = row["rejected_m2s"] + row["rejected_s2m"]
     row["watchdog_trips"] = int(counters["master"]["watchdog_trips"] + counters["slave"]["watchdog_trips"])

@@ -10,8 +10,13 @@
   ``run`` (wall time, jobs, versions).
 - ``report.md``: a short automatically generated reading (per scheme: fraction
   stable, how it splits along each axis, certified against measured stability,
-  force fidelity of stable cells), the expectations, failed cells, the maps, the
-  table, the excluded cells and the column definitions.
+  force fidelity of stable cells), the expectations, failed cells, *why* each
+  cell that is not stable or violates an expectation failed (contact losses, force
+  envelope, non-finite values, a hold window the run does not cover, watchdog
+  trips, energy, hold fidelity), the maps, the table (packet counts with their
+  denominators: delivered/sent, and dropped, superseded, rejected of each
+  direction), the excluded cells and the column definitions. A cell whose
+  ``stable`` is n/a is never counted stable.
 - ``stability_map.png``: one panel per scheme, delay axis against environment axis
   (ordered by stiffness); each square is coloured by the fraction of its cells that
   are stable (over the other axes) and says ``k/n`` and the mean force fidelity of
@@ -32,7 +37,7 @@ import numpy as np
 from teleop.matrix.cell import COLUMNS
 from teleop.matrix.spec import ExpectationResult, Matrix
 
-__all__ = ["csv_columns", "plot_stability_maps", "reading", "write_csv", "write_json", "write_report"]
+__all__ = ["csv_columns", "failure_reasons", "plot_stability_maps", "reading", "write_csv", "write_json", "write_report"]
 
 
 def csv_columns(matrix: Matrix) -> list[str]:
@@ -106,18 +111,21 @@ def reading(matrix: Matrix, rows: Sequence[Mapping[str, Any]]) -> list[str]:
         by_group[g] = sel
         ok = _ok(sel)
         failed = len(sel) - len(ok)
-        stable = [r for r in ok if r["stable"]]
+        stable = [r for r in ok if r["stable"] is True]
         text = f"- **{g}**: stable in {_pct(len(stable), len(ok))} of the cells run"
         if failed:
             text += f"; {failed} cell(s) failed to run"
-        fid = [r["force_fidelity"] for r in stable if _finite(r.get("force_fidelity"))]
+        fid = [r["fidelity_hold"] for r in stable if _finite(r.get("fidelity_hold"))]
+        n_na = sum(1 for r in ok if r.get("stable") is None)
+        if n_na:
+            text += f"; {n_na} cell(s) with no hold window (stable n/a, not counted stable)"
         if fid:
             text += f"; force fidelity of stable cells {np.mean(fid):.3f} (min {np.min(fid):.3f})"
         diss = [r["dissipation"] for r in ok if _finite(r.get("dissipation"))]
         if diss:
             text += f"; passivity controller dissipated {np.mean(diss):.3g} J on average"
         lines.append(text + ".")
-        unstable = [r for r in ok if not r["stable"]]
+        unstable = [r for r in ok if r["stable"] is not True]
         if unstable and stable:
             for a in others:
                 parts = []
@@ -127,7 +135,7 @@ def reading(matrix: Matrix, rows: Sequence[Mapping[str, Any]]) -> list[str]:
                     cell = [r for r in ok if r.get(a) == lab]
                     if not cell:
                         continue
-                    k = sum(bool(r["stable"]) for r in cell)
+                    k = sum(r["stable"] is True for r in cell)
                     parts.append(f"{lab} {k}/{len(cell)}")
                     if 0 < k < len(cell):
                         split = False
@@ -141,8 +149,8 @@ def reading(matrix: Matrix, rows: Sequence[Mapping[str, Any]]) -> list[str]:
             lines.append("  - unstable in every cell run.")
         cert = [r for r in ok if r.get("certified") is not None]
         if cert:
-            c_bad = [r["cell"] for r in cert if r["certified"] and not r["stable"]]
-            u_good = [r["cell"] for r in cert if not r["certified"] and r["stable"]]
+            c_bad = [r["cell"] for r in cert if r["certified"] and r["stable"] is not True]
+            u_good = [r["cell"] for r in cert if not r["certified"] and r["stable"] is True]
             n_cert = sum(bool(r["certified"]) for r in cert)
             text = f"  - certified (start-up check) in {_pct(n_cert, len(cert))}"
             if c_bad:
@@ -168,8 +176,8 @@ def _pairwise(matrix: Matrix, by_group: Mapping[str, Sequence[Mapping[str, Any]]
             common = set(index[a]) & set(index[b])
             if not common:
                 continue
-            a_only = sum(1 for k in common if index[a][k]["stable"] and not index[b][k]["stable"])
-            b_only = sum(1 for k in common if index[b][k]["stable"] and not index[a][k]["stable"])
+            a_only = sum(1 for k in common if index[a][k]["stable"] is True and index[b][k]["stable"] is not True)
+            b_only = sum(1 for k in common if index[b][k]["stable"] is True and index[a][k]["stable"] is not True)
             out.append(f"- {a} vs {b} on the same {len(common)} conditions: {a} stable where {b} is not "
                        f"in {a_only}, the reverse in {b_only}.")
     return out
@@ -201,10 +209,60 @@ def _md_num(x: Any, scale: float = 1.0, digits: int = 3) -> str:
 
 _TABLE = (("stable", "stable", 1.0), ("certified", "certified", 1.0),
           ("max_contact_force", "max F [N]", 1.0), ("rms_contact_force", "RMS F [N]", 1.0),
-          ("force_fidelity", "fidelity", 1.0), ("free_motion_tracking_rms", "tracking [mm]", 1e3),
+          ("fidelity_hold", "fidelity", 1.0), ("free_motion_tracking_rms", "tracking [mm]", 1e3),
           ("drift", "drift [mm]", 1e3), ("dissipation", "dissip. [J]", 1.0),
-          ("dropped", "dropped", 1.0), ("rejected", "rejected", 1.0),
-          ("deadline_misses", "misses", 1.0), ("wall_s", "wall [s]", 1.0))
+          ("m2s", "m->s deliv./sent (drop, super., rej.)", 1.0),
+          ("s2m", "s->m deliv./sent (drop, super., rej.)", 1.0),
+          ("watchdog_trips", "wd trips", 1.0), ("deadline_misses", "misses", 1.0), ("wall_s", "wall [s]", 1.0))
+
+
+def _packets(r: Mapping[str, Any], tag: str) -> str:
+    """One direction's packet counts with their denominator: ``delivered/sent (dropped,
+    superseded, rejected)``."""
+    if r.get(f"sent_{tag}") is None:
+        return "n/a"
+    return (f"{r.get(f'delivered_{tag}')}/{r.get(f'sent_{tag}')} ({r.get(f'dropped_{tag}')}, "
+            f"{r.get(f'superseded_{tag}')}, {r.get(f'rejected_{tag}')})")
+
+
+def _table_value(r: Mapping[str, Any], key: str, scale: float) -> str:
+    if key in ("m2s", "s2m"):
+        return _packets(r, key)
+    return _md_num(r.get(key), scale)
+
+
+def failure_reasons(r: Mapping[str, Any]) -> list[str]:
+    """Why a cell that ran is not stable, in the metrics' own terms (empty if stable):
+    non-finite values, a hold window the run does not cover, contact losses, the
+    force envelope against its limit; with the context that explains them
+    (watchdog trips, negative energy (4.38), the hold fidelity)."""
+    from teleop.common.analysis.metrics import ENVELOPE_LIMIT
+
+    out: list[str] = []
+    if r.get("finite") is False:
+        out.append("non-finite positions or forces")
+    if r.get("stable") is None and r.get("finite") is not False:
+        out.append("no hold window (the run ends before the release starts, or no press script "
+                   "against a wall): hold metrics n/a")
+    losses = r.get("contact_losses")
+    if isinstance(losses, int) and losses > 0:
+        out.append(f"{losses} contact loss(es) in the hold window")
+    env = r.get("force_envelope")
+    if _finite(env) and env >= ENVELOPE_LIMIT or (isinstance(env, float) and math.isinf(env)):
+        out.append(f"force envelope {_md_num(env)} >= {ENVELOPE_LIMIT} (mean F_e "
+                   f"{_md_num(r.get('hold_force_mean'))} N, max {_md_num(r.get('max_contact_force'))} N)")
+    if not out:
+        return out
+    trips = r.get("watchdog_trips")
+    if isinstance(trips, int) and trips > 0:
+        out.append(f"{trips} watchdog trip(s)")
+    e_min = r.get("energy_min")
+    if _finite(e_min) and e_min < 0.0:
+        out.append(f"energy (4.38) down to {_md_num(e_min)} J: the channel generated energy")
+    fid = r.get("fidelity_hold")
+    if _finite(fid):
+        out.append(f"hold fidelity {_md_num(fid)}")
+    return out
 
 
 def write_report(path: Path, matrix: Matrix, rows: Sequence[Mapping[str, Any]],
@@ -250,6 +308,19 @@ def write_report(path: Path, matrix: Matrix, rows: Sequence[Mapping[str, Any]],
         for r in failed:
             L.append(f"- `{r['cell']}` ({r['status']}): {r.get('error', '')}")
         L += ["", "Tracebacks: `results.json`, key `cells[].traceback`.", ""]
+    violated: dict[str, list[str]] = {}
+    for res in expectations:
+        for cell, msgs in res.violations:
+            violated.setdefault(cell, []).extend(msgs)
+    why = [(r["cell"], failure_reasons(r), violated.get(r["cell"], [])) for r in ok]
+    why = [w for w in why if w[1] or w[2]]
+    if why:
+        L += ["## Why cells failed", "",
+              "Each cell that is not stable or violates an expectation, with the measured reasons.", ""]
+        for cell, reasons, viol in why:
+            parts = reasons + [f"expectation: {m}" for m in viol if m not in reasons]
+            L.append(f"- `{cell}`: " + "; ".join(parts))
+        L.append("")
     if maps:
         L += ["## Stability maps", ""]
         L += [f"![{m.stem}]({m.name})" for m in maps] + [""]
@@ -261,7 +332,7 @@ def write_report(path: Path, matrix: Matrix, rows: Sequence[Mapping[str, Any]],
         if r.get("status") != "ok":
             vals = [r["status"]] + [""] * (len(_TABLE) - 1)
         else:
-            vals = [_md_num(r.get(k), s) for k, _, s in _TABLE]
+            vals = [_table_value(r, k, s) for k, _, s in _TABLE]
         L.append("| " + " | ".join([f"`{r['cell']}`", *(str(r.get(a)) for a in matrix.axes), *vals]) + " |")
     L.append("")
     if matrix.excluded:
@@ -326,10 +397,10 @@ def _map_figure(matrix: Matrix, rows: Sequence[Mapping[str, Any]], title: str, o
                 if not sel:
                     ax.text(ix, iy, "—", ha="center", va="center", fontsize=8, color="0.5")
                     continue
-                stable = [r for r in ok if r["stable"]]
+                stable = [r for r in ok if r["stable"] is True]
                 if ok:
                     grid[iy, ix] = len(stable) / len(ok)
-                fid = [r["force_fidelity"] for r in stable if _finite(r.get("force_fidelity"))]
+                fid = [r["fidelity_hold"] for r in stable if _finite(r.get("fidelity_hold"))]
                 text = f"{len(stable)}/{len(ok)}"
                 if fid:
                     text += f"\nK_f {np.mean(fid):.2f}"

@@ -93,6 +93,20 @@ is then at most ``k_p force_threshold |x_m^d'| dt_s``), and at the master a forc
 below it is simply dropped. An observer that is negative (only through that guard,
 or by rounding) is not paid back, but no step may make it worse.
 
+Hold
+----
+A master standing still against a contact has the largest feasible force it may
+take with an empty observer: the one that keeps it still, equal to the operator's
+push. Rendering more would push the master back (output energy the observer does
+not hold), and the credit for that only comes from the slave once its reference
+retreats, a round trip later. So the hold fidelity (F_fb / F_e) is set by how deep
+the master went during the approach, while the slave controller held the reference
+back: in the Sec. 4.6 runs (20-200 ms variable delay, seeds 1, 2) 0.35 and 0.20 at
+K_e = 6000 N/m, 0.07 and 0.007 at 6e5 N/m, under the 0.5 that issue 11 asks for.
+With the force now fed back, some seeds (3, 5, 7-9) lose contact in the hold at
+6e5 N/m: the rendered force samples kick the master, and the slave controller
+chatters on the aliased contact force.
+
 Drift compensation
 ------------------
 The slave controller leaves the slave's reference offset by ``e`` from the delayed

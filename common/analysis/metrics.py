@@ -1,23 +1,37 @@
 """Metrics of a teleoperation run, from the logged columns (MCAP or memory).
 
+Windows come from the operator script (``press``: rest until ``t0 = start_delay``,
+approach until ``t1 = t0 + approach_time``, hold until ``t2 = t1 + hold_time``,
+release until ``t3 = t2 + release_time``):
+
+- **hold window**: ``[t1 + settle, t2]``, from ``settle`` seconds after the
+  reference reached its pressed position (the contact) until the release starts.
+  A run that ends before ``t2``, a script other than ``press``, or a scenario
+  without a wall has no hold window.
+- **drift window**: ``[t3 + settle, T]``, after the release has ended and the
+  stations came to rest (``T`` the run's duration); none if the run ends first.
+
+A metric whose window is missing or empty is *unavailable* (``None``), never a
+pass: ``stable`` is then ``None`` too, and the matrix does not count the cell
+stable.
+
 Definitions (all on the wall-normal axis unless said otherwise):
 
-- **hold window**: while the operator's reference stands pressed into the wall, from
-  ``settle`` seconds after it got there until the release starts (``press`` script);
-  for other scripts the last 30 % of the run.
 - **contact losses**: contact -> no-contact transitions of the slave inside the hold
   window.
 - **force envelope**: ``(max F_e - min F_e) / mean F_e`` inside the hold window.
 - **stable**: no contact loss in the hold window, a force envelope below
-  :data:`ENVELOPE_LIMIT`, and every logged value finite. A slowly diverging
+  :data:`ENVELOPE_LIMIT`, and every logged value finite (``False`` whenever a value
+  is not finite, ``None`` when the hold window is unavailable). A slowly diverging
   oscillation (the unfiltered Ke = 6000 N/m case of Fig. 4.4) fails through contact
   losses or its growing envelope; a settled contact has an envelope near 0.
-- **force fidelity**: mean |F_fb| / mean |F_e| in the hold window (1 is perfect
-  force reflection with k_f = 1; TDP lowers it).
+- **hold fidelity** (``fidelity_hold``, the master-side criterion): mean |F_fb| /
+  mean |F_e| in the hold window, the force the operator is given against the one
+  the slave feels (1 is perfect force reflection with k_f = 1; TDP lowers it).
+  ``force_fidelity`` is the same number (its older name).
 - **free-motion tracking error**: RMS of ``x_s - k_p x_m^d`` (the slave against the
   delayed master reference it receives) while not in contact, all axes.
-- **drift**: ``|x_s - k_p x_m|`` averaged over the last 0.5 s of the run, when both
-  stand still after the contact episode.
+- **drift**: ``|x_s - k_p x_m|`` averaged over the drift window.
 - **energy** (4.38): ``E(t) = int F_h x_m' dt - int F_e x_s' dt``; its minimum.
 - **dissipation** (:func:`dissipated_energy`): energy the passivity controllers
   dissipated over the run, from their cumulative ``/scheme`` fields; None (n/a)
@@ -32,21 +46,45 @@ from typing import Any
 import numpy as np
 from teleop.common.scenario.config import Scenario
 
-__all__ = ["ENVELOPE_LIMIT", "dissipated_energy", "hold_window", "run_metrics"]
+__all__ = ["ENVELOPE_LIMIT", "dissipated_energy", "drift_window", "hold_window", "run_metrics"]
 
 #: Largest force envelope in the hold window that still counts as stable.
 ENVELOPE_LIMIT = 0.5
 
 
-def hold_window(scenario: Scenario, settle: float = 1.0) -> tuple[float, float]:
-    """The hold window [s] of a scenario (see module docstring)."""
+def _script_times(scenario: Scenario) -> tuple[float, float, float, float] | None:
+    """``(t0, t1, t2, t3)`` of a ``press`` script (see module docstring), else None."""
     op = scenario.master.operator
-    if op.script == "press":
-        t1 = op.start_delay + op.approach_time
-        t2 = t1 + op.hold_time
-        return t1 + settle, min(t2, scenario.scenario.duration)
-    T = scenario.scenario.duration
-    return 0.7 * T, T
+    if op.script != "press":
+        return None
+    t0 = op.start_delay
+    t1 = t0 + op.approach_time
+    t2 = t1 + op.hold_time
+    return t0, t1, t2, t2 + op.release_time
+
+
+def hold_window(scenario: Scenario, settle: float = 1.0) -> tuple[float, float] | None:
+    """The hold window [s] of a scenario, or None when it has none (see module
+    docstring: not a ``press`` script, no wall, or a run that ends before the
+    release starts)."""
+    times = _script_times(scenario)
+    if times is None or scenario.slave.environment.kind != "wall":
+        return None
+    _, t1, t2, _ = times
+    a = t1 + settle
+    if scenario.scenario.duration < t2 or a >= t2:
+        return None
+    return a, t2
+
+
+def drift_window(scenario: Scenario, settle: float = 1.0) -> tuple[float, float] | None:
+    """The drift window [s]: after the release ended and the stations settled;
+    None for a script without a release or a run that ends before."""
+    times = _script_times(scenario)
+    if times is None:
+        return None
+    a, T = times[3] + settle, scenario.scenario.duration
+    return (a, T) if a < T else None
 
 
 def _energy(t: np.ndarray, F: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -70,34 +108,42 @@ def run_metrics(scenario: Scenario, master: Mapping[str, np.ndarray],
     ts, tm = slave["t"], master["t"]
     Fe = slave["F_e"][:, ax]
     contact = np.asarray(slave["contact"], dtype=bool)
-    a, b = hold_window(scenario)
-    win = (ts >= a) & (ts <= b)
     finite = bool(np.isfinite(slave["x_s"]).all() and np.isfinite(master["x_m"]).all()
                   and np.isfinite(Fe).all())
-    out: dict[str, Any] = {"finite": finite, "hold_window": [a, b]}
-    if env.kind == "wall" and win.any():
+    hw = hold_window(scenario)
+    win = (ts >= hw[0]) & (ts <= hw[1]) if hw is not None else np.zeros(len(ts), dtype=bool)
+    out: dict[str, Any] = {"finite": finite, "hold_window": None if hw is None else list(hw)}
+    hold: dict[str, Any] = dict.fromkeys(("contact_losses", "force_envelope", "hold_force_mean",
+                                          "fidelity_hold"))
+    if win.any():
         c = contact[win]
-        losses = int(np.sum(c[:-1] & ~c[1:]))
+        losses = int(np.sum(c[:-1] & ~c[1:])) + int(not c[0])
         Fw = Fe[win]
         mean = float(Fw.mean())
         envelope = float((Fw.max() - Fw.min()) / mean) if mean > 1e-9 else float("inf")
         Ffb_m = np.interp(ts[win], tm, master["F_fb"][:, ax])
         fidelity = float(np.mean(np.abs(Ffb_m)) / max(1e-12, np.mean(np.abs(Fw))))
-        out.update(contact_losses=losses, force_envelope=envelope, hold_force_mean=mean,
-                   force_fidelity=fidelity,
-                   stable=bool(finite and losses == 0 and envelope < ENVELOPE_LIMIT))
+        hold.update(contact_losses=losses, force_envelope=envelope, hold_force_mean=mean,
+                    fidelity_hold=fidelity)
+        stable: bool | None = bool(finite and losses == 0 and envelope < ENVELOPE_LIMIT)
     else:
-        out.update(contact_losses=0, force_envelope=0.0, hold_force_mean=0.0,
-                   force_fidelity=float("nan"), stable=finite)
+        stable = False if not finite else None  # unavailable: never a pass
+    out.update(hold, force_fidelity=hold["fidelity_hold"], stable=stable)
     out["max_contact_force"] = float(np.max(np.abs(Fe))) if len(Fe) else 0.0
     in_c = contact & (np.abs(Fe) > 0)
     out["rms_contact_force"] = float(np.sqrt(np.mean(Fe[in_c] ** 2))) if in_c.any() else 0.0
     free = ~contact
     err = slave["x_s"][free] - slave["x_ref"][free]
-    out["free_motion_tracking_rms"] = float(np.sqrt(np.mean(err ** 2))) if err.size else 0.0
-    tail = ts >= ts[-1] - 0.5
-    xm_at_s = np.stack([np.interp(ts, tm, master["x_m"][:, k]) for k in range(master["x_m"].shape[1])], axis=1)
-    out["drift"] = float(np.mean(np.linalg.norm(slave["x_s"][tail] - kp * xm_at_s[tail], axis=1)))
+    out["free_motion_tracking_rms"] = float(np.sqrt(np.mean(err ** 2))) if err.size else None
+    dw = drift_window(scenario)
+    out["drift_window"] = None if dw is None else list(dw)
+    tail = (ts >= dw[0]) & (ts <= dw[1]) if dw is not None else np.zeros(len(ts), dtype=bool)
+    if tail.any():
+        xm_at_s = np.stack([np.interp(ts[tail], tm, master["x_m"][:, k])
+                            for k in range(master["x_m"].shape[1])], axis=1)
+        out["drift"] = float(np.mean(np.linalg.norm(slave["x_s"][tail] - kp * xm_at_s, axis=1)))
+    else:
+        out["drift"] = None
     Em = _energy(tm, master["F_h"], master["v_m"])
     Es = _energy(ts, slave["F_e"], slave["v_s"])
     E = np.interp(ts, tm, Em) - Es
