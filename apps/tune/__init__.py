@@ -56,8 +56,10 @@ from pathlib import Path
 from typing import Any
 
 from teleop.common.analysis.llewellyn import (
+    FilterSearch,
     ImpedanceParams,
     StabilityCertificate,
+    minimum_filter_constant,
     _check_delay,
     certificate,
 )
@@ -215,6 +217,16 @@ def _describe_tuning(res: TuningResult) -> str:
     )
 
 
+def _describe_search(params: ImpedanceParams, d: float, margin: float) -> tuple[str, dict[str, Any]]:
+    """tau_c of (4.30) and tau_min (the smallest certified tau) side by side."""
+    fs: FilterSearch = minimum_filter_constant(params, d, margin=margin)
+    tmin = "none" if fs.tau_min is None else f"{fs.tau_min:.6g} s ({fs.tau_min / fs.tau_c:.4g} tau_c)"
+    line = (f"filter: tau_c = {fs.tau_c:.6g} s (4.30)   tau_min = {tmin} (certified, "
+            f"d_rt = {d:g} s)   tau = {params.tau:.6g} s\n  {fs.reason}")
+    return line, {"tau_c": fs.tau_c, "tau_min": fs.tau_min,
+                  "tau_max": fs.tau_max if math.isfinite(fs.tau_max) else None, "reason": fs.reason}
+
+
 def _figures(params: ImpedanceParams, d: float, percent: float) -> dict[str, Any]:
     from teleop.tune import plots as tune_plots
 
@@ -255,6 +267,8 @@ def _run_tune(args: argparse.Namespace) -> int:
     cert = res.certificate
     print(_describe_tuning(res))
     print(cert.describe())
+    search_line, search = _describe_search(res.params, problem.round_trip_delay, 1.0)
+    print(search_line)
     if args.out:
         d = problem.round_trip_delay
         figures = _figures(res.params, d, args.sensitivity)
@@ -269,6 +283,7 @@ def _run_tune(args: argparse.Namespace) -> int:
                 "Ks_min", "seed")},
             "tuning": res.to_dict(),
             "certificate": cert.to_dict(),
+            "filter": search,
         }
         files = _write_all(Path(args.out), summary, {"tuning.toml": tuning_toml_text(
             res.params, d, header)}, figures)
@@ -283,8 +298,11 @@ def _run_check(args: argparse.Namespace) -> int:
                                              else args.margin)
     print(f"{args.check}:\n" + _fmt_params(params))
     print(cert.describe())
+    search_line, search = _describe_search(params, d, 1.0 if args.margin is None else args.margin)
+    print(search_line)
     if args.out:
-        summary = {"command": "check", "file": str(args.check), "certificate": cert.to_dict()}
+        summary = {"command": "check", "file": str(args.check), "certificate": cert.to_dict(),
+                   "filter": search}
         files = _write_all(Path(args.out), summary, {}, _figures(params, d, args.sensitivity))
         print(f"wrote {', '.join(files)} to {args.out}")
     return 0 if cert.ok else 1

@@ -4,7 +4,10 @@ The master port filters the delayed slave force with the second-order low-pass o
 (4.27), ``F_e^d,f = F_e^d / (1 + s tau)^2``, discretised at the master period with a
 zero-order hold (the matrix exponential of scipy.linalg); the slave port passes the
 master signals through. ``tau``
-is given, or ``"auto"`` for the critical constant tau_c of (4.30).
+is given, or ``"auto"`` (the default): the smallest tau the certificate accepts for
+the scenario's round trip (:func:`~teleop.common.analysis.llewellyn.minimum_filter_constant`:
+tau_c of (4.30) when that certifies, else a search above it). When no tau exists the
+start-up check fails saying so (or, with ``allow_unstable``, runs at tau_c).
 
 At start-up the tuning (``[impedance]`` plus tau) is checked against the scenario's
 worst-case round-trip delay (the two directions' delay bounds added, or the
@@ -32,7 +35,7 @@ from teleop.channel.schemes.base import (
 from teleop.common.analysis.llewellyn import (
     ImpedanceParams,
     certificate,
-    critical_filter_constant,
+    minimum_filter_constant,
 )
 from teleop.common.errors import AnalysisError, ConfigError
 from teleop.common.validate import number
@@ -129,6 +132,7 @@ class LlewellynScheme(Scheme):
     def __init__(self, tau: float) -> None:
         self.tau = tau
         self.certificate: Any = None
+        self.search: Any = None  # the tau = "auto" search (FilterSearch), if any
 
     @classmethod
     def from_config(cls, table: Mapping[str, Any], scenario: Any) -> LlewellynScheme:
@@ -136,23 +140,27 @@ class LlewellynScheme(Scheme):
         if extra:
             raise ConfigError(f"scheme.{extra[0]}",
                               "unknown key for scheme 'llewellyn'; known: round_trip_delay, tau")
-        raw = table.get("tau", "auto")
-        if raw == "auto":
-            tau = critical_filter_constant(impedance_params(scenario))
-        else:
-            tau = number(raw, "scheme.tau", lo=0.0)
-        scheme = cls(tau)
         from teleop.channel.delay import max_delay
 
         declared = number(table.get("round_trip_delay", 0.0), "scheme.round_trip_delay", lo=0.0)
         d_rt = max(declared, max_delay(scenario, "master_to_slave") + max_delay(scenario, "slave_to_master"))
+        raw = table.get("tau", "auto")
+        search = None
+        if raw == "auto":
+            search = minimum_filter_constant(impedance_params(scenario), d_rt)
+            tau = search.tau_min if search.tau_min is not None else search.tau_c
+        else:
+            tau = number(raw, "scheme.tau", lo=0.0)
+        scheme = cls(tau)
+        scheme.search = search
         cert = certificate(impedance_params(scenario, tau), d_rt)
         scheme.certificate = cert
         if not cert.ok and not scenario.scenario.allow_unstable:
+            head = (f"tau = \"auto\": {search.reason}" if search is not None else
+                    f"the llewellyn tuning is not absolutely stable for a {d_rt:g} s round trip")
             raise ConfigError(
-                "scheme",
-                f"the llewellyn tuning is not absolutely stable for a {d_rt:g} s round trip "
-                f"(set scenario.allow_unstable = true to run it anyway):\n{cert.describe()}",
+                "scheme.tau" if search is not None else "scheme",
+                f"{head} (set scenario.allow_unstable = true to run it anyway):\n{cert.describe()}",
             )
         return scheme
 

@@ -61,6 +61,8 @@ __all__ = [
     "frequency_grid",
     "certificate",
     "check_params",
+    "FilterSearch",
+    "minimum_filter_constant",
 ]
 
 #: Relative tolerance of the inequality tests tau >= tau_c (4.30): the tuning sets
@@ -845,3 +847,94 @@ def check_params(params: ImpedanceParams, round_trip_delay: float) -> StabilityC
     scenario asks for an unstable setting); ``describe()`` gives the message.
     """
     return certificate(params, round_trip_delay, margin=1.0)
+
+
+@dataclass(frozen=True)
+class FilterSearch:
+    """Result of :func:`minimum_filter_constant`.
+
+    Attributes:
+        tau_c: the critical constant of (4.30) [s], where the search starts.
+        tau_min: the smallest certified filter constant [s], or None when none exists.
+        tau_max: the stiffness condition's bound: (4.29) holds only for ``tau`` below
+            it [s] (``K_c,tau`` falls with tau); ``inf`` without delay.
+        certificate: at ``tau_min``, or at the last tau tried when none exists.
+        reason: a plain sentence saying what was found.
+    """
+
+    tau_c: float
+    tau_min: float | None
+    tau_max: float
+    certificate: StabilityCertificate
+    reason: str
+
+    @property
+    def found(self) -> bool:
+        return self.tau_min is not None
+
+
+def minimum_filter_constant(params: ImpedanceParams, round_trip_delay: float, *,
+                            margin: float = 1.0, n_grid: int = 160,
+                            rel_tol: float = 1e-5) -> FilterSearch:
+    """The smallest filter constant tau that the certificate accepts (``tau = "auto"``).
+
+    (4.29) and (4.30) are necessary, not sufficient: for some tunings the delayed
+    Lambda (4.28) dips below zero at mid frequencies for tau just above tau_c. The
+    search starts at tau_c (below it (4.30) fails); the stiffness condition (4.29),
+    ``K_s < margin K_c,tau`` with ``K_c,tau = 2 sqrt(D_m D_s / (k_p k_f)) / (2 tau + d_rt)``,
+    bounds tau from above by ``tau_max``. It certifies on a geometric grid of
+    ``n_grid`` points in ``[tau_c, tau_max)``; the first certified point and the one
+    before it bracket the smallest certified tau, which bisection refines to
+    ``rel_tol``. None exists when ``tau_max <= tau_c`` (proved by the two bounds) or
+    when no grid point certifies (the reason names the failing condition).
+
+    Args:
+        params: the tuning (its ``tau`` is ignored).
+        round_trip_delay: worst-case round trip d_rt [s].
+        margin: as in :func:`certificate`.
+        n_grid: grid points between tau_c and tau_max (or 1000 tau_c).
+        rel_tol: relative width of the final bracket.
+    """
+    d = _check_delay(round_trip_delay)
+    m = _check_value("margin", margin, "stiffness margin", "-", allow_zero=False)
+    tau_c = critical_filter_constant(params)
+    k_bound = 2.0 * math.sqrt(params.Dm * params.Ds / params.kpkf) / m  # m K_c,tau (2 tau + d)
+    tau_max = 0.5 * (k_bound / params.Ks - d) if params.Ks > 0.0 else math.inf
+
+    def cert(tau: float) -> StabilityCertificate:
+        return certificate(params.replace(tau=tau), d, margin=m)
+
+    first = cert(tau_c)
+    if first.ok:
+        return FilterSearch(tau_c, tau_c, tau_max, first, "tau_c of (4.30) certifies: tau_min = tau_c")
+    if tau_max <= tau_c:
+        return FilterSearch(
+            tau_c, None, tau_max, first,
+            f"no filter constant exists: (4.30) needs tau >= tau_c = {tau_c:.6g} s but (4.29) "
+            f"needs tau < {tau_max:.6g} s (K_s = {params.Ks:g} N/m against K_c,tau)")
+    hi_end = tau_max if math.isfinite(tau_max) else 1000.0 * tau_c
+    grid = tau_c * (hi_end / tau_c) ** (np.arange(1, n_grid + 1) / n_grid)
+    grid[-1] = hi_end * (1.0 - 1e-9) if math.isfinite(tau_max) else grid[-1]
+    lo, last = tau_c, first
+    for tau in grid:
+        c = cert(float(tau))
+        if c.ok:
+            hi, c_hi = float(tau), c
+            while hi - lo > rel_tol * hi:
+                mid = 0.5 * (lo + hi)
+                c_mid = cert(mid)
+                if c_mid.ok:
+                    hi, c_hi = mid, c_mid
+                else:
+                    lo = mid
+            return FilterSearch(tau_c, hi, tau_max, c_hi,
+                                f"tau_min = {hi:.6g} s = {hi / tau_c:.4g} tau_c "
+                                f"(tau_c = {tau_c:.6g} s does not certify: "
+                                f"{', '.join(f.name for f in first.failures)})")
+        lo, last = float(tau), c
+    fails = sorted({f.name for f in last.failures} | {f.name for f in first.failures})
+    return FilterSearch(
+        tau_c, None, tau_max, last,
+        f"no filter constant certifies for a {d:g} s round trip: none of {n_grid} values in "
+        f"[tau_c = {tau_c:.6g} s, {hi_end:.6g} s) passes ({', '.join(fails)} fail)"
+        + (f"; above {tau_max:.6g} s (4.29) fails" if math.isfinite(tau_max) else ""))
