@@ -4,7 +4,9 @@ Writes into ``--out`` (default ``runs/sim/<scenario>``):
 
 * ``summary.json``: the scenario, and per variant its metrics (errors measured against
   the exact desired dynamics, torques, constraint violations, step times), tick
-  status counts and the ``repr`` of the controller that ran;
+  status counts and the ``repr`` of the controller that ran; ``thesis``: what the
+  thesis says about the scenario (figure, and its number where it gives one) beside
+  the measured metric;
 * PNG plots (``tasks.png``, ``errors.png``, ``joints.png``, ``torques.png``,
   ``sliding.png``);
 * ``sim.mcap``: one JSON-schema channel per variant, ``/sim/<variant>/state``, one
@@ -30,6 +32,7 @@ from teleop.common.sim.mpsmc_sim import (
     TARGET,
     RunResult,
     Scenario,
+    compare_with_thesis,
     get_scenario,
     run_scenario,
 )
@@ -92,6 +95,7 @@ def write_outputs(sc: Scenario, results: dict[str, RunResult], out: Path, *, mca
         "variants": {
             name: {"metrics": r.metrics, "statuses": r.statuses, "controller": r.controller} for name, r in results.items()
         },
+        "thesis": compare_with_thesis(sc, results),
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     _plots(sc, results, out)

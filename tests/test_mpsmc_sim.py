@@ -70,12 +70,51 @@ def test_saturation_holds_only_with_the_sliding_share():
 
 
 def test_joint_limits_hold_only_with_adaptation():
+    """Fig. 3.11 with reachable limits: they bind on the way (q1 <= 2.75, q2 <= -1.2,
+    q3 <= -1.5 against an unconstrained peak of q1 = 2.855, q3 = -1.391 and an end at
+    q2 = -0.938) and the end-effector target is reached inside them."""
     r = _run("3.7.3-joint-limits", 6.0)
-    ad, no = r["adaptation"].metrics, r["no-adaptation"].metrics
-    # measured: worst violation 7.8 mrad with adaptation, 128 mrad without
-    assert ad["joint_limit_violation"] < 0.02
-    assert no["joint_limit_violation"] > 0.05
-    assert no["joint_limit_violation"] > 5 * ad["joint_limit_violation"]
+    ad, no = r["adaptation"], r["no-adaptation"]
+    upper = np.array([2.75, -1.2, -1.5])
+    # measured: worst violation 0.1 mrad with adaptation, 332 mrad without
+    assert ad.metrics["joint_limit_violation"] < 0.005
+    assert no.metrics["joint_limit_violation"] > 0.05
+    # the limits bind: q1, q2, q3 reach their bounds with adaptation
+    assert np.all(ad.series["q"][:, :3].max(axis=0) > upper - 2e-3)
+    # ... with a small impedance error: the target is reached (measured 1.2 mm at 8 s),
+    # the impedance equation's late peak-to-peak stays small (3.0 N; 10.3 N without)
+    assert ad.metrics["ee_target_final"] < 0.02
+    assert ad.metrics["impedance_err_p2p_late"] < 0.5 * no.metrics["impedance_err_p2p_late"]
+    # without adaptation the motion is erratic: the last link spins (q4 up to 8.4 rad)
+    assert no.metrics["ee_err_max"] > 1.0 > ad.metrics["ee_err_max"]
+
+
+def test_orientation_is_unwrapped():
+    """A link that turns past +-pi is followed continuously (no 2 pi jumps in the
+    series, the figures or the errors)."""
+    no = _run("3.7.3-joint-limits", 6.0)["no-adaptation"].series
+    assert np.abs(np.diff(no["q"][:, 3])).max() < 0.5  # the joints move continuously ...
+    phi = no["phi"]
+    assert np.abs(np.diff(phi)).max() < 0.5  # ... and so does the orientation
+    assert np.ptp(phi) > 0.0
+
+
+def test_delay_contact_prediction_keeps_the_contact_impedance():
+    """Fig. 3.13: against the wall with a two-step actuation delay, prediction keeps the
+    desired impedance in contact, at the price of a slightly larger position error."""
+    r = _run("3.7.4-delay-contact", 5.0)
+    d, p, free = (r[k].metrics for k in ("delay", "delay-prediction", "no-delay"))
+    for m in (d, p, free):
+        assert m["forbidden_violation"] < 1e-3
+        assert m["force_max"] > 1.0  # the contact is established
+    # measured (5 s): RMS impedance error 5.12 N (delay), 0.92 N (prediction), 0.80 N (no
+    # delay); peak-to-peak over the second half 29.6 / 8.0 / 7.6 N (at 10 s: 30.6 / 1.0 /
+    # 5.1 N); position error max 14.5 / 15.6 / 12.1 mm
+    assert p["impedance_err_rms"] < 0.3 * d["impedance_err_rms"]
+    assert p["impedance_err_p2p_late"] < 0.5 * d["impedance_err_p2p_late"]
+    assert p["ee_err_max"] < 0.03
+    assert p["ee_err_max"] > free["ee_err_max"]  # "some performance deterioration"
+    assert abs(r["delay-prediction"].series["force"][-1, 1]) == pytest.approx(1.538, abs=0.1)
 
 
 def test_delay_prediction_shrinks_the_limit_cycle():

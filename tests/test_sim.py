@@ -18,6 +18,12 @@ def test_sim_writes_summary_plots_and_mcap(tmp_path, capsys):
     share = summary["variants"]["share"]
     assert share["metrics"]["tau_req_max"] <= 500.0 + 1e-3  # (3.68) already in the first 0.4 s
     assert "TorqueLimit" in share["controller"]
+    # the thesis's claims beside the measured numbers
+    claims = {(c["variant"], c["metric"]): c for c in summary["thesis"]}
+    bound = claims[("share", "tau_req_max")]
+    assert bound["thesis"] == 500.0 and bound["measured"] == share["metrics"]["tau_req_max"]
+    assert "Fig. 3.10" in bound["thesis_says"]
+    assert claims[("no-share", "tau_req_max")]["thesis"] is None  # qualitative
     for png in ("tasks.png", "errors.png", "joints.png", "torques.png", "sliding.png"):
         assert (out / png).stat().st_size > 10_000
     msgs = list(read_messages(out / "sim.mcap"))

@@ -48,12 +48,14 @@ from teleop.common.sim.plants.planar4 import (
 
 __all__ = [
     "JOINT3_TARGET",
+    "Claim",
     "ORIENTATION_TARGET",
     "SCENARIOS",
     "TARGET",
     "RunResult",
     "Scenario",
     "Variant",
+    "compare_with_thesis",
     "get_scenario",
     "run_scenario",
     "run_variant",
@@ -128,6 +130,23 @@ class Variant:
 
 
 @dataclass(frozen=True)
+class Claim:
+    """A number or statement of the thesis about a scenario, set beside a metric.
+
+    Attributes:
+        text: what the thesis says (figure and words).
+        variant: the variant measured.
+        metric: the :func:`run_variant` metric measured.
+        thesis: the thesis's number, when it gives one (None: qualitative).
+    """
+
+    text: str
+    variant: str
+    metric: str
+    thesis: float | None = None
+
+
+@dataclass(frozen=True)
 class Scenario:
     """A subsection of Sec. 3.7.
 
@@ -148,6 +167,7 @@ class Scenario:
     duration: float = 8.0
     wall: bool = False
     forbidden: bool = False
+    thesis: tuple[Claim, ...] = ()
 
 
 # Contact scenario geometry (chosen so that T0 must touch the wall to approach its target
@@ -156,7 +176,12 @@ WALL_Y = 2.6  #: the wall is the half-plane y >= WALL_Y (normal +y into the wall
 FORBIDDEN_LO = (-4.0, -1.0, -1.0)  #: forbidden box lower corner [m]
 FORBIDDEN_HI = (-1.5, 2.55, 1.0)  #: forbidden box upper corner [m]
 BOX_HORIZON = 0.3  #: look-ahead of the forbidden-box constraint [s]
-JOINT_LIMITS = ((-np.inf, -np.inf, -np.inf, -np.inf), (np.inf, -1.3, -1.25, -0.5))  #: [rad]; target not reachable inside them
+#: Joint limits of 3.7.3 [rad]: upper bounds on q1, q2, q3 that the unconstrained
+#: motion crosses on its way (it peaks at q1 = 2.855 at 2.0 s, q3 = -1.391 at 2.4 s, and
+#: ends at q2 = -0.938), with the end-effector target still reachable inside them
+#: (redundancy: the orientation task T1 gives way). The earlier bounds (q2 <= -1.3,
+#: q3 <= -1.25, q4 <= -0.5) left the target out of reach (206 mm final error).
+JOINT_LIMITS = ((-np.inf, -np.inf, -np.inf, -np.inf), (2.75, -1.2, -1.5, np.inf))
 
 _FULL = "mpsmc"
 SCENARIOS: dict[str, Scenario] = {
@@ -168,6 +193,13 @@ SCENARIOS: dict[str, Scenario] = {
             (Variant("impedance", "impedance"), Variant("mpsmc-no-ism", "mpsmc-no-ism"),
              Variant("mpsmc-no-null-space", "mpsmc-no-null-space"), Variant("mpsmc", _FULL)),
             duration=8.0,
+            thesis=(
+                Claim("Fig. 3.3: standard impedance control keeps a steady-state error", "impedance", "ee_target_final"),
+                Claim("Fig. 3.3: the MPSMC reaches the target with the desired dynamics", "mpsmc", "ee_err_final", 0.0),
+                Claim("Fig. 3.6: without ISM a reaching phase (error while it lasts)", "mpsmc-no-ism", "ee_err_max"),
+                Claim("Fig. 3.3: without null-space sliding an orientation error at steady state",
+                      "mpsmc-no-null-space", "phi_err_final"),
+            ),
         ),
         Scenario(
             "3.7.1-tracking",
@@ -176,6 +208,10 @@ SCENARIOS: dict[str, Scenario] = {
              Variant("mpsmc-no-null-space", "mpsmc-no-null-space"), Variant("mpsmc", _FULL)),
             tracking=True,
             duration=10.0,
+            thesis=(
+                Claim("Fig. 3.5: small tracking error with the MPSMC", "mpsmc", "ee_err_max"),
+                Claim("Fig. 3.5: larger error with standard impedance control", "impedance", "ee_err_max"),
+            ),
         ),
         Scenario(
             "3.7.2-contact",
@@ -184,6 +220,13 @@ SCENARIOS: dict[str, Scenario] = {
             duration=10.0,
             wall=True,
             forbidden=True,
+            thesis=(
+                Claim("Fig. 3.7: the forbidden region is never entered", "regulation", "forbidden_violation", 0.0),
+                Claim("Fig. 3.8: small error to the desired dynamics in contact (regulation)", "regulation",
+                      "ee_err_final"),
+                Claim("Fig. 3.9: small error to the desired dynamics in contact (tracking)", "tracking",
+                      "ee_err_final"),
+            ),
         ),
         Scenario(
             "3.7.3-saturation",
@@ -191,6 +234,12 @@ SCENARIOS: dict[str, Scenario] = {
             (Variant("no-share", _FULL, torque_limit=500.0, sliding_share=False, config={"clip_torque": False}),
              Variant("share", _FULL, torque_limit=500.0, sliding_share=True, config={"clip_torque": False})),
             duration=5.0,
+            thesis=(
+                Claim("Fig. 3.10: with the share of (3.68) the torque stays within 500 N m", "share",
+                      "tau_req_max", 500.0),
+                Claim("Fig. 3.10: without it the request goes far beyond the bound", "no-share", "tau_req_max"),
+                Claim("Fig. 3.10: the price is an error to the unsaturated dynamics", "share", "ee_err_max"),
+            ),
         ),
         Scenario(
             "3.7.3-joint-limits",
@@ -198,6 +247,13 @@ SCENARIOS: dict[str, Scenario] = {
             (Variant("no-adaptation", _FULL, config={"adaptation": False}, joint_limits=JOINT_LIMITS),
              Variant("adaptation", _FULL, config={"adaptation": True}, joint_limits=JOINT_LIMITS)),
             duration=8.0,
+            thesis=(
+                Claim("Fig. 3.11: with adaptation the limits hold", "adaptation", "joint_limit_violation", 0.0),
+                Claim("Fig. 3.11: ... with a small impedance error (end effector at its target)", "adaptation",
+                      "ee_target_final"),
+                Claim("Fig. 3.11: without it erratic motion and constraint violations", "no-adaptation",
+                      "joint_limit_violation"),
+            ),
         ),
         Scenario(
             "3.7.4-delay",
@@ -207,6 +263,34 @@ SCENARIOS: dict[str, Scenario] = {
              Variant("delay-prediction", _FULL, config={"delay_steps": 2, "predict_delay": True}, plant_delay=2)),
             tracking=True,
             duration=10.0,
+            thesis=(
+                Claim("Fig. 3.12: without prediction a limit cycle of about +-20 N against the desired impedance",
+                      "delay", "impedance_err_p2p_late", 40.0),
+                Claim("Fig. 3.12: with prediction remarkably less oscillation", "delay-prediction",
+                      "impedance_err_p2p_late"),
+                Claim("Fig. 3.12: no delay, for comparison", "no-delay", "impedance_err_p2p_late"),
+            ),
+        ),
+        Scenario(
+            "3.7.4-delay-contact",
+            "two-step (8 ms) actuation delay, regulation against the 3.7.2 wall and forbidden box: "
+            "without / with prediction (Fig. 3.13)",
+            (Variant("no-delay", _FULL),
+             Variant("delay", _FULL, config={"delay_steps": 2, "predict_delay": False}, plant_delay=2),
+             Variant("delay-prediction", _FULL, config={"delay_steps": 2, "predict_delay": True}, plant_delay=2)),
+            tracking=False,
+            duration=10.0,
+            wall=True,
+            forbidden=True,
+            thesis=(
+                Claim("Fig. 3.13: with prediction the contact is established robustly", "delay-prediction",
+                      "force_max"),
+                Claim("Fig. 3.13: ... with some deterioration of position error", "delay-prediction",
+                      "ee_err_max"),
+                Claim("Fig. 3.13: ... and of orientation error", "delay-prediction", "phi_err_max"),
+                Claim("without prediction (for comparison)", "delay", "ee_err_max"),
+                Claim("no delay (for comparison)", "no-delay", "ee_err_max"),
+            ),
         ),
     )
 }
@@ -333,6 +417,9 @@ def run_variant(scenario: Scenario, variant: Variant, duration: float | None = N
         d1.step(TS, [ORIENTATION_TARGET])
         d2.step(TS, JOINT3_TARGET)
     series = {k: np.array(vs) for k, vs in S.items()}
+    # atan2 wraps the orientation into (-pi, pi]: unwrap it over time so that figures
+    # and errors follow the link through a full turn instead of jumping by 2 pi
+    series["phi"] = np.unwrap(series["phi"])
     return RunResult(variant.name, series, _metrics(series, variant, scenario, viol_j, viol_box), statuses, repr(ctrl))
 
 
@@ -382,4 +469,15 @@ def run_scenario(name: str, duration: float | None = None, variants: tuple[str, 
             out[v.name] = run_variant(sc, v, duration)
     if variants is not None and not out:
         raise ConfigError("variants", f"none of {variants} in {name}; known: {[v.name for v in sc.variants]}")
+    return out
+
+
+def compare_with_thesis(scenario: Scenario, results: dict[str, RunResult]) -> list[dict[str, object]]:
+    """The scenario's :class:`Claim` s with the measured metric beside each (the ones
+    whose variant ran), for ``summary.json``."""
+    out: list[dict[str, object]] = []
+    for c in scenario.thesis:
+        if c.variant in results:
+            out.append({"thesis_says": c.text, "variant": c.variant, "metric": c.metric,
+                        "thesis": c.thesis, "measured": results[c.variant].metrics[c.metric]})
     return out
