@@ -93,19 +93,35 @@ is then at most ``k_p force_threshold |x_m^d'| dt_s``), and at the master a forc
 below it is simply dropped. An observer that is negative (only through that guard,
 or by rounding) is not paid back, but no step may make it worse.
 
+Caps on the fed-back force
+--------------------------
+Two caps at the master only ever lower the scaling g (so every step stays as passive
+as the observer demands):
+
+- ``inelastic_stop`` [true]: the force may at most stop the master within the step,
+  ``F . v_end(g) >= 0`` with ``v_end`` the step's end velocity under (4.5). The power
+  constraint alone bounds the *mean* velocity, so a large force sample against a
+  master moving into it (an aliased impact sample of tens of N) may reverse it,
+  an elastic bounce that costs no energy but kicks the master back; in the Sec. 4.6
+  runs at K_e = 6e5 N/m these kicks made the slave lose contact through the hold
+  (seeds 3, 5, 7-9).
+- ``force_cap_tau`` [0.05 s]: the rendered force is capped by a first-order low-pass
+  of the received one (its projection on it), so single aliased samples are clipped
+  while a settled force passes whole.
+
 Hold
 ----
-A master standing still against a contact has the largest feasible force it may
-take with an empty observer: the one that keeps it still, equal to the operator's
-push. Rendering more would push the master back (output energy the observer does
-not hold), and the credit for that only comes from the slave once its reference
+A master standing still against a contact with an empty observer gets the largest
+feasible force: the one that keeps it still, equal to the operator's push.
+Rendering more would push the master back (output energy the observer does not
+hold), and the credit for that only comes from the slave once its reference
 retreats, a round trip later. So the hold fidelity (F_fb / F_e) is set by how deep
 the master went during the approach, while the slave controller held the reference
-back: in the Sec. 4.6 runs (20-200 ms variable delay, seeds 1, 2) 0.35 and 0.20 at
-K_e = 6000 N/m, 0.07 and 0.007 at 6e5 N/m, under the 0.5 that issue 11 asks for.
-With the force now fed back, some seeds (3, 5, 7-9) lose contact in the hold at
-6e5 N/m: the rendered force samples kick the master, and the slave controller
-chatters on the aliased contact force.
+back: in the Sec. 4.6 runs (20-200 ms variable delay, seeds 1, 2) 0.36 and 0.76 at
+K_e = 6000 N/m, 0.14 and 0.04 at 6e5 N/m, against the 0.5 that issue 11 asks for.
+Letting the slave retreat its reference (passive: it gives the master credit) while
+the master renders less lifts the fidelity to 0.8-1.0 at 6000 N/m, but at 6e5 N/m
+the master's resulting motion makes the contact chatter; not done.
 
 Drift compensation
 ------------------
@@ -128,7 +144,8 @@ exceed the true one by what the fade removed.
 
 Config keys (``[scheme]``, defaults in brackets): ``force_threshold`` [1e-3 N],
 ``drift_compensation`` [true], ``drift_gain`` [2.0 1/s], ``drift_max_rate``
-[0.05 m/s], ``local_dissipation`` [false].
+[0.05 m/s], ``local_dissipation`` [false], ``inelastic_stop`` [true],
+``force_cap_tau`` [0.05 s].
 
 Logged on ``/scheme`` by each port: ``E_in``, ``E_out`` (own, [J]), ``E_obs`` (the
 observer (4.40)/(4.41)), ``E_diss`` (dissipated by its controller), ``E_nc`` (the
@@ -183,6 +200,10 @@ class TdpParams:
         drift_gain: rate of the drift compensation [1/s].
         drift_max_rate: bound on the compensation's reference velocity [m/s].
         local_dissipation: count the D_m, D_s terms of (4.39) in the port powers.
+        inelastic_stop: the master controller never feeds back more force than stops
+            the master within the step (no elastic bounce off the force samples).
+        force_cap_tau: time constant [s] of the low-pass that caps the fed-back force
+            (spikes are clipped to it; 0 = no cap).
     """
 
     Mm: float
@@ -196,6 +217,8 @@ class TdpParams:
     drift_gain: float = 2.0
     drift_max_rate: float = 0.05
     local_dissipation: bool = False
+    inelastic_stop: bool = True
+    force_cap_tau: float = 0.05
 
 
 class EnergyLedger:
@@ -352,6 +375,8 @@ class TdpMasterPort(_LedgerPort, MasterPort):
         self.alpha = 0.0
         self._u = np.zeros(dof)  # the step's free mean velocity, set by power()
         self._s = 0.0
+        self._F_lp = np.zeros(dof)  # low-pass of the received force (force_cap_tau)
+        self._lp = 1.0 - math.exp(-dt / params.force_cap_tau) if params.force_cap_tau > 0.0 else 1.0
 
     def __repr__(self) -> str:
         return f"TdpMasterPort({self.ledger!r})"
@@ -383,6 +408,7 @@ class TdpMasterPort(_LedgerPort, MasterPort):
                 g = 0.0
             else:
                 g = _crossing(q2, q1, q0 - c)
+        g = self._caps(F, view, g, (q2, q1, q0), c)
         P = (q2 * g + q1) * g + q0
         led.book(P, dt)
         if g < 1.0:
@@ -393,6 +419,29 @@ class TdpMasterPort(_LedgerPort, MasterPort):
             led.E_diss += max(-(1.0 - g) * self.p.kf * float(F @ v), 0.0) * dt
         self.alpha = 1.0 - g
         return F if g == 1.0 else g * F
+
+    def _caps(self, F: np.ndarray, view: MasterView, g: float, q: tuple[float, float, float],
+              c: float) -> float:
+        """The two caps on the feedback scale (each only lowers it, so the step stays
+        passive): an inelastic stop and the low-pass spike cap (module docstring)."""
+        p = self.p
+        if p.force_cap_tau > 0.0:
+            self._F_lp = self._F_lp + self._lp * (F - self._F_lp)
+        F2 = float(F @ F)
+        if g <= 0.0 or F2 <= _TINY:
+            return g
+        caps = []
+        if p.inelastic_stop:  # k_f g F may at most stop the master: F . v_end(g) >= 0
+            v_end = 2.0 * self._u - view.v
+            caps.append(float(F @ v_end) / (2.0 * self._s * F2))
+        if p.force_cap_tau > 0.0:
+            caps.append(float(F @ self._F_lp) / F2)
+        q2, q1, q0 = q
+        for cap in caps:
+            cap = min(1.0, max(0.0, cap))
+            if cap < g and (q2 * cap + q1) * cap + q0 >= c:
+                g = cap
+        return g
 
     def internals(self) -> dict[str, float]:
         return {**self.ledger.internals(), "alpha": self.alpha}
@@ -492,7 +541,8 @@ class TdpSlavePort(_LedgerPort, SlavePort):
                 "drift": float(np.linalg.norm(self.offset))}
 
 
-_KEYS = ("force_threshold", "drift_compensation", "drift_gain", "drift_max_rate", "local_dissipation")
+_KEYS = ("force_threshold", "drift_compensation", "drift_gain", "drift_max_rate", "local_dissipation",
+         "inelastic_stop", "force_cap_tau")
 
 
 class TdpScheme(Scheme):
@@ -521,12 +571,13 @@ class TdpScheme(Scheme):
         if extra:
             raise ConfigError(f"scheme.{extra[0]}", f"unknown key for scheme 'tdp'; known: {', '.join(_KEYS)}")
         kw: dict[str, Any] = {}
-        if "force_threshold" in table:
-            kw["force_threshold"] = number(table["force_threshold"], "scheme.force_threshold", lo=0.0)
+        for key in ("force_threshold", "force_cap_tau"):
+            if key in table:
+                kw[key] = number(table[key], f"scheme.{key}", lo=0.0)
         for key in ("drift_gain", "drift_max_rate"):
             if key in table:
                 kw[key] = number(table[key], f"scheme.{key}", lo=0.0, lo_open=True, allow_inf=True)
-        for key in ("drift_compensation", "local_dissipation"):
+        for key in ("drift_compensation", "local_dissipation", "inelastic_stop"):
             if key in table:
                 kw[key] = boolean(table[key], f"scheme.{key}")
         imp = scenario.impedance
