@@ -176,9 +176,13 @@ def run(args: argparse.Namespace) -> int:
         if "measured_delay" in stats and "injected_delay" in stats:
             print(f"  measured - injected delay {direction}: mean "
                   f"{(stats['measured_delay']['mean'] - stats['injected_delay']['mean']) * 1e3:.2f} ms")
-    print(f"  contact: max force {m['max_contact_force']:.2f} N, hold force {m['hold_force_mean']:.2f} N, "
-          f"contact losses {m['contact_losses']}, stable {m['stable']}")
-    print(f"  free-motion tracking error (RMS): {m['free_motion_tracking_rms'] * 1e3:.2f} mm")
+    def na(x: float | None, fmt: str, scale: float = 1.0) -> str:
+        return "n/a" if x is None else format(x * scale, fmt)
+
+    print(f"  contact: max force {m['max_contact_force']:.2f} N, hold force {na(m['hold_force_mean'], '.2f')} N, "
+          f"contact losses {na(m['contact_losses'], 'd')}, hold fidelity {na(m['fidelity_hold'], '.3f')}, "
+          f"stable {'n/a (the run ends before the hold does)' if m['stable'] is None else m['stable']}")
+    print(f"  free-motion tracking error (RMS): {na(m['free_motion_tracking_rms'], '.2f', 1e3)} mm")
     statuses = _arm_statuses(out)
     if statuses:
         print("  MPSMC tick statuses: " + "; ".join(f"{role} {c}" for role, c in statuses.items()))

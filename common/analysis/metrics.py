@@ -4,11 +4,11 @@ Windows come from the operator script (``press``: rest until ``t0 = start_delay`
 approach until ``t1 = t0 + approach_time``, hold until ``t2 = t1 + hold_time``,
 release until ``t3 = t2 + release_time``):
 
-- **hold window**: ``[t1 + settle, t2]``, from ``settle`` seconds after the
+- **hold window**: ``[t1 + 1 s, t2]``, from a second after the
   reference reached its pressed position (the contact) until the release starts.
   A run that ends before ``t2``, a script other than ``press``, or a scenario
   without a wall has no hold window.
-- **drift window**: ``[t3 + settle, T]``, after the release has ended and the
+- **drift window**: ``[t3 + 0.5 s, T]``, after the release has ended and the
   stations came to rest (``T`` the run's duration); none if the run ends first.
 
 A metric whose window is missing or empty is *unavailable* (``None``), never a
@@ -77,7 +77,7 @@ def hold_window(scenario: Scenario, settle: float = 1.0) -> tuple[float, float] 
     return a, t2
 
 
-def drift_window(scenario: Scenario, settle: float = 1.0) -> tuple[float, float] | None:
+def drift_window(scenario: Scenario, settle: float = 0.5) -> tuple[float, float] | None:
     """The drift window [s]: after the release ended and the stations settled;
     None for a script without a release or a run that ends before."""
     times = _script_times(scenario)
