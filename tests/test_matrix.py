@@ -318,7 +318,7 @@ def test_default_matrix_is_valid() -> None:
 # ---------------------------------------------------------------------------------------
 # Issue 11: honest metrics, a report that explains.
 
-def test_cell_shorter_than_the_operator_script_is_not_stable(tmp_path) -> None:
+def test_cell_shorter_than_the_operator_script_is_not_stable(tmp_path, small_run) -> None:
     """A 3 s cell of a press that releases at 3.5 s has no hold window: its hold
     metrics are n/a, `stable` is n/a and not counted stable, `stable = true` is
     violated, and report.md says why; the packet counts carry their denominators."""
@@ -338,17 +338,16 @@ def test_cell_shorter_than_the_operator_script_is_not_stable(tmp_path) -> None:
     report = (tmp_path / "out" / "report.md").read_text()
     assert "stable in 0/1" in report and "no hold window" in report
     assert "## Why cells failed" in report
-    # the same scenario over its whole script is stable, with its hold metrics
-    full = load_matrix(SMALL)
-    job = _job(full, "llewellyn__d50__Ke600")
-    ok = run_cell(job)
-    assert ok["stable"] is True and ok["fidelity_hold"] == pytest.approx(1.0, abs=0.05)
+    # the same cell over its whole script (the small matrix) is stable, with its hold metrics
+    _, _, rows = small_run
+    ok = rows["llewellyn__d50__Ke600"]
+    assert ok["stable"] == "true" and float(ok["fidelity_hold"]) == pytest.approx(1.0, abs=0.05)
     # packets: what was sent, what arrived and what became of it
     for tag in ("m2s", "s2m"):
-        sent, got = ok[f"sent_{tag}"], ok[f"received_{tag}"]
+        sent, got = int(ok[f"sent_{tag}"]), int(ok[f"received_{tag}"])
         assert 0 <= sent - got <= 60  # no loss on this cell; the last 50 ms still in flight
-        assert ok[f"delivered_{tag}"] + ok[f"superseded_{tag}"] + ok[f"dropped_{tag}"] <= got
-    assert ok["superseded_m2s"] > 0  # 1 kHz master into a 250 Hz slave: most are superseded
+        assert int(ok[f"delivered_{tag}"]) + int(ok[f"superseded_{tag}"]) + int(ok[f"dropped_{tag}"]) <= got
+    assert int(ok["superseded_m2s"]) > 0  # 1 kHz master into a 250 Hz slave: most are superseded
 
 
 def test_failure_reasons_name_the_metrics() -> None:
