@@ -69,7 +69,12 @@ it in ``E_diss``:
 
 - master (velocity in, force out): the force fed back is scaled,
   ``F_e^d <- (1 - alpha) F_e^d``, with the smallest ``alpha`` in [0, 1] that keeps
-  ``W_m >= 0`` (a root of the step's power, quadratic in alpha through v_m);
+  ``W_m >= 0`` (the largest feasible scaling ``g = 1 - alpha``: a root of the step's
+  power, quadratic in g through v_m; with an empty observer and a still master
+  holding a contact both 0 and a root just below 1 qualify, and the root is taken, so
+  the operator feels the contact). ``E_diss`` books the power of the removed force
+  against the master's motion, ``-alpha k_f F_e^d . v_m`` (>= 0 when the controller
+  acts): a still master costs nothing, however long it holds;
 - slave (force in, motion out): the reference is slowed along the force (parallel
   passivity controller), ``x_m^d' <- x_m^d' - b F_e`` with the smallest ``b >= 0``
   that keeps ``W_s >= 0``; logged as ``beta``, the fraction of the reference motion
@@ -87,6 +92,36 @@ unbounded. The one division, by |F_e|^2 at the slave, is guarded by
 is then at most ``k_p force_threshold |x_m^d'| dt_s``), and at the master a force
 below it is simply dropped. An observer that is negative (only through that guard,
 or by rounding) is not paid back, but no step may make it worse.
+
+Caps on the fed-back force
+--------------------------
+Two caps at the master only ever lower the scaling g (so every step stays as passive
+as the observer demands):
+
+- ``inelastic_stop`` [true]: the force may at most stop the master within the step,
+  ``F . v_end(g) >= 0`` with ``v_end`` the step's end velocity under (4.5). The power
+  constraint alone bounds the *mean* velocity, so a large force sample against a
+  master moving into it (an aliased impact sample of tens of N) may reverse it,
+  an elastic bounce that costs no energy but kicks the master back; in the Sec. 4.6
+  runs at K_e = 6e5 N/m these kicks made the slave lose contact through the hold
+  (seeds 3, 5, 7-9).
+- ``force_cap_tau`` [0.05 s]: the rendered force is capped by a first-order low-pass
+  of the received one (its projection on it), so single aliased samples are clipped
+  while a settled force passes whole.
+
+Hold
+----
+A master standing still against a contact with an empty observer gets the largest
+feasible force: the one that keeps it still, equal to the operator's push.
+Rendering more would push the master back (output energy the observer does not
+hold), and the credit for that only comes from the slave once its reference
+retreats, a round trip later. So the hold fidelity (F_fb / F_e) is set by how deep
+the master went during the approach, while the slave controller held the reference
+back: in the Sec. 4.6 runs (20-200 ms variable delay, seeds 1, 2) 0.36 and 0.76 at
+K_e = 6000 N/m, 0.14 and 0.04 at 6e5 N/m, against the 0.5 that issue 11 asks for.
+Letting the slave retreat its reference (passive: it gives the master credit) while
+the master renders less lifts the fidelity to 0.8-1.0 at 6000 N/m, but at 6e5 N/m
+the master's resulting motion makes the contact chatter; not done.
 
 Drift compensation
 ------------------
@@ -109,7 +144,8 @@ exceed the true one by what the fade removed.
 
 Config keys (``[scheme]``, defaults in brackets): ``force_threshold`` [1e-3 N],
 ``drift_compensation`` [true], ``drift_gain`` [2.0 1/s], ``drift_max_rate``
-[0.05 m/s], ``local_dissipation`` [false].
+[0.05 m/s], ``local_dissipation`` [false], ``inelastic_stop`` [true],
+``force_cap_tau`` [0.05 s].
 
 Logged on ``/scheme`` by each port: ``E_in``, ``E_out`` (own, [J]), ``E_obs`` (the
 observer (4.40)/(4.41)), ``E_diss`` (dissipated by its controller), ``E_nc`` (the
@@ -164,6 +200,10 @@ class TdpParams:
         drift_gain: rate of the drift compensation [1/s].
         drift_max_rate: bound on the compensation's reference velocity [m/s].
         local_dissipation: count the D_m, D_s terms of (4.39) in the port powers.
+        inelastic_stop: the master controller never feeds back more force than stops
+            the master within the step (no elastic bounce off the force samples).
+        force_cap_tau: time constant [s] of the low-pass that caps the fed-back force
+            (spikes are clipped to it; 0 = no cap).
     """
 
     Mm: float
@@ -177,6 +217,8 @@ class TdpParams:
     drift_gain: float = 2.0
     drift_max_rate: float = 0.05
     local_dissipation: bool = False
+    inelastic_stop: bool = True
+    force_cap_tau: float = 0.05
 
 
 class EnergyLedger:
@@ -293,15 +335,24 @@ def _smallest_positive_root(c2: float, c1: float, need: float) -> float:
 
 
 def _crossing(q2: float, q1: float, slack: float) -> float:
-    """The root in [0, 1] of ``q2 l^2 + q1 l + slack`` when ``slack >= 0`` and
-    ``q2 + q1 + slack < 0`` (non-negative at 0, negative at 1: exactly one root)."""
+    """The largest ``l`` in [0, 1] with ``q2 l^2 + q1 l + slack >= 0``, when ``slack >= 0``
+    and ``q2 + q1 + slack < 0`` (non-negative at 0, negative at 1).
+
+    The feasible set is an interval from 0: for a concave step power (``q2 < 0``) it
+    ends at the larger root, for a convex one at the smaller. Taking the *largest*
+    feasible scaling matters when the observer is empty and the unscaled step power
+    a hair below zero (a still master holding a balanced contact): then both 0 and a
+    root just below 1 are roots, and 0 would cut the whole force feedback.
+    """
     if q2 == 0.0:
         return min(1.0, max(0.0, -slack / q1))
     disc = math.sqrt(max(q1 * q1 - 4.0 * q2 * slack, 0.0))
     den = -q1 + disc if q1 <= 0.0 else -q1 - disc  # both roots, cancellation-free
     roots = (2.0 * slack / den if den != 0.0 else math.inf, den / (2.0 * q2))
     inside = [r for r in roots if 0.0 <= r <= 1.0]
-    return min(inside) if inside else 0.0
+    if not inside:
+        return 0.0
+    return max(inside) if q2 < 0.0 else min(inside)
 
 
 class TdpMasterPort(_LedgerPort, MasterPort):
@@ -322,6 +373,10 @@ class TdpMasterPort(_LedgerPort, MasterPort):
         self._Dl = params.Dm if params.local_dissipation else 0.0
         self._zero = np.zeros(dof)
         self.alpha = 0.0
+        self._u = np.zeros(dof)  # the step's free mean velocity, set by power()
+        self._s = 0.0
+        self._F_lp = np.zeros(dof)  # low-pass of the received force (force_cap_tau)
+        self._lp = 1.0 - math.exp(-dt / params.force_cap_tau) if params.force_cap_tau > 0.0 else 1.0
 
     def __repr__(self) -> str:
         return f"TdpMasterPort({self.ledger!r})"
@@ -333,6 +388,7 @@ class TdpMasterPort(_LedgerPort, MasterPort):
         # mean velocity over the step under feedback g F: v_m = u - s g F
         u = view.v + (0.5 * dt / p.Mm) * (view.F_h - p.Dm * view.v - p.Km * view.x)
         s = 0.5 * dt * kf / p.Mm
+        self._u, self._s = u, s
         F2 = float(F @ F)
         return s * F2 * (Dl * s - kf), float(F @ u) * (kf - 2.0 * Dl * s), Dl * float(u @ u)
 
@@ -352,12 +408,40 @@ class TdpMasterPort(_LedgerPort, MasterPort):
                 g = 0.0
             else:
                 g = _crossing(q2, q1, q0 - c)
+        g = self._caps(F, view, g, (q2, q1, q0), c)
         P = (q2 * g + q1) * g + q0
         led.book(P, dt)
         if g < 1.0:
-            led.E_diss += max(P - P1, 0.0) * dt
+            # what the controller really takes out: the power of the force it removed,
+            # (1 - g) k_f F_e^d, against the master's motion v_m(g) over the step (zero
+            # while a still master holds a contact; not the counterfactual P(1) - P(g))
+            v = self._u - self._s * g * F
+            led.E_diss += max(-(1.0 - g) * self.p.kf * float(F @ v), 0.0) * dt
         self.alpha = 1.0 - g
         return F if g == 1.0 else g * F
+
+    def _caps(self, F: np.ndarray, view: MasterView, g: float, q: tuple[float, float, float],
+              c: float) -> float:
+        """The two caps on the feedback scale (each only lowers it, so the step stays
+        passive): an inelastic stop and the low-pass spike cap (module docstring)."""
+        p = self.p
+        if p.force_cap_tau > 0.0:
+            self._F_lp = self._F_lp + self._lp * (F - self._F_lp)
+        F2 = float(F @ F)
+        if g <= 0.0 or F2 <= _TINY:
+            return g
+        caps = []
+        if p.inelastic_stop:  # k_f g F may at most stop the master: F . v_end(g) >= 0
+            v_end = 2.0 * self._u - view.v
+            caps.append(float(F @ v_end) / (2.0 * self._s * F2))
+        if p.force_cap_tau > 0.0:
+            caps.append(float(F @ self._F_lp) / F2)
+        q2, q1, q0 = q
+        for cap in caps:
+            cap = min(1.0, max(0.0, cap))
+            if cap < g and (q2 * cap + q1) * cap + q0 >= c:
+                g = cap
+        return g
 
     def internals(self) -> dict[str, float]:
         return {**self.ledger.internals(), "alpha": self.alpha}
@@ -457,7 +541,8 @@ class TdpSlavePort(_LedgerPort, SlavePort):
                 "drift": float(np.linalg.norm(self.offset))}
 
 
-_KEYS = ("force_threshold", "drift_compensation", "drift_gain", "drift_max_rate", "local_dissipation")
+_KEYS = ("force_threshold", "drift_compensation", "drift_gain", "drift_max_rate", "local_dissipation",
+         "inelastic_stop", "force_cap_tau")
 
 
 class TdpScheme(Scheme):
@@ -486,12 +571,13 @@ class TdpScheme(Scheme):
         if extra:
             raise ConfigError(f"scheme.{extra[0]}", f"unknown key for scheme 'tdp'; known: {', '.join(_KEYS)}")
         kw: dict[str, Any] = {}
-        if "force_threshold" in table:
-            kw["force_threshold"] = number(table["force_threshold"], "scheme.force_threshold", lo=0.0)
+        for key in ("force_threshold", "force_cap_tau"):
+            if key in table:
+                kw[key] = number(table[key], f"scheme.{key}", lo=0.0)
         for key in ("drift_gain", "drift_max_rate"):
             if key in table:
                 kw[key] = number(table[key], f"scheme.{key}", lo=0.0, lo_open=True, allow_inf=True)
-        for key in ("drift_compensation", "local_dissipation"):
+        for key in ("drift_compensation", "local_dissipation", "inelastic_stop"):
             if key in table:
                 kw[key] = boolean(table[key], f"scheme.{key}")
         imp = scenario.impedance
