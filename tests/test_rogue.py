@@ -25,12 +25,16 @@ import teleop.master  # noqa: F401
 import teleop.slave  # noqa: F401
 
 PER_CLASS = 10_000
+#: the default scenario with a longer hold (16 s instead of 10 s), so that the attack fits
+#: in the run on a loaded machine too
+DURATION = 16.0
+LONGER = [f"scenario.duration={DURATION}", "master.operator.hold_time=11.0"]
 ROGUE = Path(__file__).with_name("_rogue.py")
 
 
 def previous_run_packets(path: Path) -> None:
     """Genuine packets of another run (its own run id) of the same scenario."""
-    sc = make_scenario()
+    sc = make_scenario(*LONGER)
     out: dict[str, list[bytes]] = {"master": [], "slave": []}
     run_id = new_run_id()
     for role, steps in (("master", 3000), ("slave", 750)):
@@ -45,7 +49,7 @@ def previous_run_packets(path: Path) -> None:
 def test_rogue_process_cannot_crash_lock_out_or_steer_a_real_run(tmp_path: Path) -> None:
     previous = tmp_path / "previous.msgpack"
     previous_run_packets(previous)
-    sc = make_scenario()
+    sc = make_scenario(*LONGER)
     safe = safety_limits(sc)
     port = free_port()
     prefix = f"teleop/rogue-{uuid.uuid4().hex[:8]}"
@@ -56,8 +60,8 @@ def test_rogue_process_cannot_crash_lock_out_or_steer_a_real_run(tmp_path: Path)
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=dict(os.environ, PYTHONUNBUFFERED="1"))
     out = tmp_path / "run"
     try:
-        rc_m, rc_s, text = run_pair(None, ['scenario.clock="realtime"', *loopback_overrides(port, prefix)],
-                                    out, timeout_s=90.0)
+        rc_m, rc_s, text = run_pair(None, ['scenario.clock="realtime"', *LONGER, *loopback_overrides(port, prefix)],
+                                    out, timeout_s=120.0)
         r_out, r_err = rogue.communicate(timeout=60)
     finally:
         if rogue.poll() is None:
@@ -68,7 +72,7 @@ def test_rogue_process_cannot_crash_lock_out_or_steer_a_real_run(tmp_path: Path)
     assert "error" not in report, (report, r_err)
     windows = report["windows"]
     assert set(windows) == {"random", "malformed", "replay_same", "replay_previous", "future", "stamps", "forged"}
-    assert windows["forged"][1] < 9.0, f"the attack outlasted the run: {report}"
+    assert windows["forged"][1] < DURATION - 2.0, f"the attack outlasted the run: {report}"
     for role in ("master", "slave"):
         assert is_complete(out / f"{role}.mcap"), role
     rep = {role: json.loads((out / f"{role}.json").read_text()) for role in ("master", "slave")}
@@ -88,7 +92,7 @@ def test_rogue_process_cannot_crash_lock_out_or_steer_a_real_run(tmp_path: Path)
             + why.get("workspace", 0) >= PER_CLASS // 20, (role, why)
         assert ch["duplicate"] + why.get("stale", 0) >= PER_CLASS // 2, (role, ch)  # same-run replays
         assert why.get("error", 0) == 0, (role, why)                          # nothing unexpected raised
-        assert ch["delivered"] > 0.4 * 2500, json.dumps({role: r}, indent=1)  # ~2450 undisturbed
+        assert ch["delivered"] > 0.4 * 250 * DURATION, json.dumps({role: r}, indent=1)  # 98 % undisturbed
     logs = {role: read_arrays(out / f"{role}.mcap", [f"/{role}/state", "/channel/rx"]) for role in ("master", "slave")}
     s, m = logs["slave"]["/slave/state"], logs["master"]["/master/state"]
     # the envelope: contact force and rendered feedback under 20 N (a genuine run: 7.4 N)
@@ -100,7 +104,7 @@ def test_rogue_process_cannot_crash_lock_out_or_steer_a_real_run(tmp_path: Path)
     for role in ("master", "slave"):
         rx = logs[role]["/channel/rx"]
         t = rx["t"][rx["event"] == "delivered"]
-        assert t[0] < 1.0 and t[-1] > 9.5, (role, t[0], t[-1])
+        assert t[0] < 1.0 and t[-1] > DURATION - 0.5, (role, t[0], t[-1])
         gap = float(np.diff(t).max())
         assert gap < 1.0, f"{role}: deliveries paused for {gap:.3f} s"
 
@@ -109,7 +113,7 @@ def test_a_stranger_with_another_scenario_is_ignored_and_the_right_peer_found(tm
     """A ``hello`` with another fingerprint no longer aborts the master: the stranger
     gives up after its own start-up timeout, and the right slave then runs with it."""
     ov = [*loopback_overrides(free_port(), f"teleop/stranger-{uuid.uuid4().hex[:6]}"),
-          "scenario.duration=1.0", 'scenario.clock="lockstep"']
+          "scenario.duration=1.0", 'scenario.clock="lockstep"', "transport.startup_timeout=120.0"]
 
     def spawn(role: str, extra: list[str], out: Path) -> subprocess.Popen:
         args = [sys.executable, "-m", "teleop", role, "--out", str(out)]
@@ -119,12 +123,12 @@ def test_a_stranger_with_another_scenario_is_ignored_and_the_right_peer_found(tm
 
     master = spawn("master", [], tmp_path / "run")
     stranger = spawn("slave", ["scenario.seed=99", "transport.startup_timeout=3.0"], tmp_path / "stranger")
-    _, err = stranger.communicate(timeout=60)
+    _, err = stranger.communicate(timeout=120)
     assert stranger.returncode == 1 and "non-matching hellos ignored" in err, err
     assert master.poll() is None, "the master must still be waiting"
     slave = spawn("slave", [], tmp_path / "run")
-    s_out, s_err = slave.communicate(timeout=60)
-    m_out, m_err = master.communicate(timeout=60)
+    s_out, s_err = slave.communicate(timeout=120)
+    m_out, m_err = master.communicate(timeout=120)
     assert master.returncode == 0 and slave.returncode == 0, m_err + s_err
     assert "ignored a hello" in m_err
     reports = [json.loads((tmp_path / "run" / f"{r}.json").read_text()) for r in ("master", "slave")]
