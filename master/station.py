@@ -95,7 +95,12 @@ def make_master_station(scenario: Scenario) -> MasterStation:
     kind = scenario.master.kind
     if kind not in MASTER_STATIONS:
         raise ConfigError("master.kind", f"unknown station kind {kind!r}; known: {', '.join(sorted(MASTER_STATIONS))}")
-    return MASTER_STATIONS[kind](scenario)
+    cls = MASTER_STATIONS[kind]
+    options = scenario.master.options
+    if options and not getattr(cls, "takes_options", False):
+        raise ConfigError(f"master.options.{next(iter(options))}",
+                          f"station kind {kind!r} takes no options (remove [master.options])")
+    return cls(scenario)
 
 
 register_station_factory("master", make_master_station)

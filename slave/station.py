@@ -96,7 +96,12 @@ def make_slave_station(scenario: Scenario) -> SlaveStation:
     kind = scenario.slave.kind
     if kind not in SLAVE_STATIONS:
         raise ConfigError("slave.kind", f"unknown station kind {kind!r}; known: {', '.join(sorted(SLAVE_STATIONS))}")
-    return SLAVE_STATIONS[kind](scenario)
+    cls = SLAVE_STATIONS[kind]
+    options = scenario.slave.options
+    if options and not getattr(cls, "takes_options", False):
+        raise ConfigError(f"slave.options.{next(iter(options))}",
+                          f"station kind {kind!r} takes no options (remove [slave.options])")
+    return cls(scenario)
 
 
 register_station_factory("slave", make_slave_station)

@@ -30,6 +30,6 @@ def make_scheme(scenario: Any) -> Scheme:
     """
     table = scenario.scheme
     name = table.get("name")
-    if name not in SCHEMES:
+    if not isinstance(name, str) or name not in SCHEMES:
         raise ConfigError("scheme.name", f"unknown scheme {name!r}; known: {', '.join(sorted(SCHEMES))}")
     return SCHEMES[name].from_config(table, scenario)

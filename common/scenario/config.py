@@ -73,14 +73,20 @@ file (each uses its part). Its tables and keys, with units and defaults (the def
     zenoh_config = ""        # a Zenoh JSON5 file replacing the embedded peer config
     lockstep_timeout = 10.0  # wall time a lockstep step waits for its peer [s]
     startup_timeout = 30.0   # wall time to find the peer [s]
+    # [transport.tls]        # the authenticated profile (teleop.channel.security):
+    # ca = "certs/ca.pem"    # mutual TLS + access control on certificate names; every
+    #                        # endpoint is then tls/HOST:PORT. master_cert, master_key,
+    #                        # slave_cert, slave_key default to ROLE.pem/ROLE.key beside ca
 
     [log]
     chunk_size = 32768       # MCAP chunk [bytes]
     flush_interval = 0.5     # realtime runs: a chunk at least this often [s]
 
-Every mistake (unknown key, wrong type, out-of-range value, rates that do not divide,
-missing files) raises one :class:`~teleop.common.errors.ConfigError` naming the
-dotted key, before any process starts anything.
+Every number has a lower and an upper bound (the field's metadata; see each
+dataclass). Every mistake (unknown key, wrong type, out-of-range value, rates that do
+not divide, missing files, a file that is not UTF-8 TOML or nests too deep) raises one
+:class:`~teleop.common.errors.ConfigError` naming the dotted key or the file, before
+any process starts anything.
 """
 
 from __future__ import annotations
@@ -109,6 +115,7 @@ __all__ = [
     "Scenario",
     "ScenarioInfo",
     "StationConfig",
+    "TlsConfig",
     "TransportConfig",
     "WatchdogConfig",
     "parse_override",
@@ -128,8 +135,8 @@ class ScenarioInfo:
     """``[scenario]``: what runs, how long, on which clock."""
 
     name: str = "sec4.6"
-    duration: float = _f(10.0, lo=0.0, lo_open=True, doc="run length [s]")
-    seed: int = 1
+    duration: float = _f(10.0, lo=1e-3, hi=1e6, doc="run length [s]")
+    seed: int = field(default=1, metadata={"lo": 0, "hi": 2**63 - 1})
     clock: Literal["lockstep", "realtime"] = "lockstep"
     dof: int = field(default=1, metadata={"lo": 1, "hi": 3})
     allow_unstable: bool = False
@@ -139,14 +146,14 @@ class ScenarioInfo:
 class ImpedanceConfig:
     """``[impedance]``: desired master (4.5) and slave (4.10) impedances and scalings."""
 
-    Mm: float = _f(0.2, lo=0.0, lo_open=True, doc="master mass [kg]")
-    Dm: float = _f(20.0, lo=0.0, lo_open=True, doc="master damping [Ns/m]")
-    Km: float = _f(0.0, lo=0.0, doc="master stiffness [N/m]")
-    Ms: float = _f(0.2, lo=0.0, lo_open=True, doc="slave mass [kg]")
-    Ds: float = _f(6.0, lo=0.0, lo_open=True, doc="slave damping [Ns/m]")
-    Ks: float = _f(40.0, lo=0.0, doc="slave stiffness [N/m]")
-    kp: float = _f(1.0, lo=0.0, lo_open=True, doc="position scaling")
-    kf: float = _f(1.0, lo=0.0, lo_open=True, doc="force scaling")
+    Mm: float = _f(0.2, lo=1e-6, hi=1e4, doc="master mass [kg]")
+    Dm: float = _f(20.0, lo=1e-6, hi=1e6, doc="master damping [Ns/m]")
+    Km: float = _f(0.0, lo=0.0, hi=1e7, doc="master stiffness [N/m]")
+    Ms: float = _f(0.2, lo=1e-6, hi=1e4, doc="slave mass [kg]")
+    Ds: float = _f(6.0, lo=1e-6, hi=1e6, doc="slave damping [Ns/m]")
+    Ks: float = _f(40.0, lo=0.0, hi=1e7, doc="slave stiffness [N/m]")
+    kp: float = _f(1.0, lo=1e-3, hi=1e3, doc="position scaling")
+    kf: float = _f(1.0, lo=1e-3, hi=1e3, doc="force scaling")
 
 
 @dataclass(frozen=True)
@@ -157,16 +164,17 @@ class OperatorConfig:
     scripted reference (thesis Sec. 4.6 models the user as a position regulator).
     """
 
-    stiffness: float = _f(300.0, lo=0.0, doc="K_h [N/m]")
-    damping: float = _f(10.0, lo=0.0, doc="D_h [Ns/m]")
-    mass: float = _f(0.0, lo=0.0, doc="M_h [kg]")
+    stiffness: float = _f(300.0, lo=0.0, hi=1e6, doc="K_h [N/m]")
+    damping: float = _f(10.0, lo=0.0, hi=1e5, doc="D_h [Ns/m]")
+    mass: float = _f(0.0, lo=0.0, hi=1e3, doc="M_h [kg]")
     script: Literal["press", "waypoints", "free"] = "press"
-    depth: float = _f(0.1, lo=0.0, doc="reference past the wall while pressing [m]")
-    approach_time: float = _f(1.5, lo=0.0, lo_open=True, doc="[s]")
-    hold_time: float = _f(5.0, lo=0.0, doc="[s]")
-    release_time: float = _f(1.5, lo=0.0, lo_open=True, doc="[s]")
-    start_delay: float = _f(0.5, lo=0.0, doc="rest before moving [s]")
-    waypoints: tuple[tuple[float, ...], ...] = ()
+    depth: float = _f(0.1, lo=0.0, hi=10.0, doc="reference past the wall while pressing [m]")
+    approach_time: float = _f(1.5, lo=1e-3, hi=1e6, doc="[s]")
+    hold_time: float = _f(5.0, lo=0.0, hi=1e6, doc="[s]")
+    release_time: float = _f(1.5, lo=1e-3, hi=1e6, doc="[s]")
+    start_delay: float = _f(0.5, lo=0.0, hi=1e6, doc="rest before moving [s]")
+    #: rows ``[t, x0, (x1, x2)]``: times in [0, 1e6] s, positions within ``limits.position``
+    waypoints: tuple[tuple[float, ...], ...] = field(default=(), metadata={"lo": -1e6, "hi": 1e6})
 
 
 @dataclass(frozen=True)
@@ -174,10 +182,10 @@ class EnvironmentConfig:
     """``[slave.environment]``: a unilateral wall with the contact law (3.81)."""
 
     kind: Literal["wall", "none"] = "wall"
-    position: float = _f(0.1, doc="x_e [m]")
+    position: float = _f(0.1, lo=-10.0, hi=10.0, doc="x_e [m], within limits.position")
     axis: int = field(default=0, metadata={"lo": 0, "hi": 2})
-    stiffness: float = _f(6000.0, lo=0.0, doc="Ke [N/m]")
-    damping: float = _f(50.0, lo=0.0, doc="De [Ns/m^2] (force De * delta * delta')")
+    stiffness: float = _f(6000.0, lo=0.0, hi=1e8, doc="Ke [N/m]")
+    damping: float = _f(50.0, lo=0.0, hi=1e6, doc="De [Ns/m^2] (force De * delta * delta')")
 
 
 @dataclass(frozen=True)
@@ -186,7 +194,7 @@ class StationConfig:
 
     kind: str = "ideal"
     rate: int = field(default=1000, metadata={"lo": 1, "hi": 100000})
-    substep: float = _f(1e-4, lo=0.0, lo_open=True, doc="plant integration step [s]")
+    substep: float = _f(1e-4, lo=1e-7, hi=1.0, doc="plant integration step [s]")
     operator: OperatorConfig = field(default_factory=OperatorConfig)
     environment: EnvironmentConfig = field(default_factory=EnvironmentConfig)
     #: station-kind specific options (the ``arm`` kind reads its own keys here)
@@ -228,19 +236,39 @@ class ChannelConfig:
 class WatchdogConfig:
     """``[watchdog]``: what each station does when its peer falls silent."""
 
-    timeout_periods: float = _f(10.0, lo=1.0, doc="peer periods of silence that trip it")
-    hold_damping: float = _f(20.0, lo=0.0, doc="[Ns/m]")
-    fade_time: float = _f(0.1, lo=0.0, lo_open=True, doc="[s]")
-    resume_time: float = _f(0.05, lo=0.0, lo_open=True, doc="[s]")
+    timeout_periods: float = _f(10.0, lo=1.0, hi=1e6, doc="peer periods of silence that trip it")
+    hold_damping: float = _f(20.0, lo=0.0, hi=1e6, doc="[Ns/m]")
+    fade_time: float = _f(0.1, lo=1e-4, hi=1e4, doc="[s]")
+    resume_time: float = _f(0.05, lo=1e-4, hi=1e4, doc="[s]")
 
 
 @dataclass(frozen=True)
 class LimitsConfig:
     """``[limits]``: magnitude bounds a received message must respect."""
 
-    position: float = _f(10.0, lo=0.0, lo_open=True, doc="[m]")
-    velocity: float = _f(50.0, lo=0.0, lo_open=True, doc="[m/s]")
-    force: float = _f(1e5, lo=0.0, lo_open=True, doc="[N]")
+    position: float = _f(10.0, lo=1e-3, hi=1e3, doc="[m]")
+    velocity: float = _f(50.0, lo=1e-3, hi=1e4, doc="[m/s]")
+    force: float = _f(1e5, lo=1e-3, hi=1e7, doc="[N]")
+
+
+@dataclass(frozen=True)
+class TlsConfig:
+    """``[transport.tls]``: certificate files of the authenticated profile
+    (:mod:`teleop.channel.security`), relative to the scenario file.
+
+    Each station reads only its own pair: a ``ROLE_cert``/``ROLE_key`` left empty is
+    ``ROLE.pem``/``ROLE.key`` beside ``ca`` (what ``teleop certs DIR`` writes).
+    """
+
+    ca: str = ""
+    master_cert: str = ""
+    master_key: str = ""
+    slave_cert: str = ""
+    slave_key: str = ""
+
+    @property
+    def enabled(self) -> bool:
+        return bool(self.ca)
 
 
 @dataclass(frozen=True)
@@ -254,8 +282,10 @@ class TransportConfig:
     slave_connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
     mode: Literal["peer", "client"] = "peer"
     zenoh_config: str = ""
-    lockstep_timeout: float = _f(10.0, lo=0.0, lo_open=True, doc="[s]")
-    startup_timeout: float = _f(30.0, lo=0.0, lo_open=True, doc="[s]")
+    lockstep_timeout: float = _f(10.0, lo=1e-3, hi=3600.0, doc="[s]")
+    startup_timeout: float = _f(30.0, lo=1e-3, hi=86400.0, doc="[s]")
+    #: the authenticated profile (mutual TLS and access control); off when ``ca`` is ""
+    tls: TlsConfig = field(default_factory=lambda: TlsConfig())
 
 
 @dataclass(frozen=True)
@@ -263,7 +293,7 @@ class LogConfig:
     """``[log]``: MCAP chunking."""
 
     chunk_size: int = field(default=32768, metadata={"lo": 1024, "hi": 1 << 26})
-    flush_interval: float = _f(0.5, lo=0.0, lo_open=True, doc="[s]")
+    flush_interval: float = _f(0.5, lo=1e-3, hi=3600.0, doc="[s]")
 
 
 @dataclass(frozen=True)
@@ -419,7 +449,8 @@ def parse_scenario(data: Mapping[str, Any], *, source: str = "",
         table = data.get(role, {})
         if not isinstance(table, Mapping):
             raise ConfigError(role, f"must be a table, got {type(table).__name__}")
-        data[role] = _merge(_KIND_DEFAULTS.get(table.get("kind"), defaults), table)
+        kind = table.get("kind")
+        data[role] = _merge(_KIND_DEFAULTS.get(kind, defaults) if isinstance(kind, str) else defaults, table)
     scheme = data.get("scheme")
     if isinstance(scheme, Mapping) and "name" not in scheme:
         # keys without a name refine the default scheme (``--set scheme.tau=0.02``)
@@ -428,6 +459,10 @@ def parse_scenario(data: Mapping[str, Any], *, source: str = "",
     sc = dataclasses.replace(sc, source=source, base_dir=str(base_dir))
     _cross_checks(sc)
     return sc
+
+
+#: most plant sub-steps per control period (a finer step only burns time)
+MAX_SUBSTEPS = 100_000
 
 
 def _cross_checks(sc: Scenario) -> None:
@@ -441,6 +476,28 @@ def _cross_checks(sc: Scenario) -> None:
                 f"{role}.substep",
                 f"{st.substep:g} s does not divide the control period {1.0 / st.rate:g} s",
             )
+        if round(n) > MAX_SUBSTEPS:
+            raise ConfigError(f"{role}.substep", f"{round(n)} sub-steps per period (at most {MAX_SUBSTEPS})")
+        if sc.scenario.duration < 1.0 / st.rate:
+            raise ConfigError("scenario.duration",
+                              f"{sc.scenario.duration:g} s is shorter than one {role} period {1.0 / st.rate:g} s")
+    lim = sc.limits.position
+    env = sc.slave.environment
+    if abs(env.position) > lim:
+        raise ConfigError("slave.environment.position", f"|{env.position:g}| m is beyond limits.position = {lim:g} m")
+    if env.kind == "wall" and sc.master.operator.script == "press" \
+            and abs(env.position) + sc.master.operator.depth > lim:
+        raise ConfigError("master.operator.depth",
+                          f"the reference wall + depth = {abs(env.position) + sc.master.operator.depth:g} m "
+                          f"is beyond limits.position = {lim:g} m")
+    tc = sc.transport
+    for name in ("master_listen", "master_connect", "slave_listen", "slave_connect"):
+        for i, ep in enumerate(getattr(tc, name)):
+            if tc.tls.enabled and not tc.zenoh_config and not ep.startswith("tls/"):
+                raise ConfigError(f"transport.{name}[{i}]",
+                                  f"{ep!r}: with [transport.tls] every endpoint is tls/HOST:PORT")
+            if ep.startswith("tls/") and not tc.tls.enabled:
+                raise ConfigError(f"transport.{name}[{i}]", f"{ep!r} needs [transport.tls] (ca, certificates)")
     if sc.slave.environment.kind == "wall" and sc.slave.environment.axis >= sc.scenario.dof:
         raise ConfigError("slave.environment.axis",
                           f"axis {sc.slave.environment.axis} >= dof {sc.scenario.dof}")
@@ -455,6 +512,12 @@ def _cross_checks(sc: Scenario) -> None:
                                   f"needs 1 + dof = {1 + sc.scenario.dof} numbers, got {len(row)}")
             if row[0] <= prev:
                 raise ConfigError(f"master.operator.waypoints[{i}]", "times must increase")
+            if row[0] < 0.0:
+                raise ConfigError(f"master.operator.waypoints[{i}][0]", f"time {row[0]:g} s is negative")
+            for j, x in enumerate(row[1:], start=1):
+                if abs(x) > lim:
+                    raise ConfigError(f"master.operator.waypoints[{i}][{j}]",
+                                      f"|{x:g}| m is beyond limits.position = {lim:g} m")
             prev = row[0]
 
 
@@ -474,6 +537,10 @@ def parse_override(text: str) -> tuple[list[str], Any]:
         value = tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:
         value = raw.strip()
+    except RecursionError:
+        raise ConfigError(key, f"value nested too deep (at most {MAX_DEPTH} levels)") from None
+    if _depth(value, MAX_DEPTH) > MAX_DEPTH:
+        raise ConfigError(key, f"value nested too deep (at most {MAX_DEPTH} levels)")
     return key.split("."), value
 
 
@@ -507,11 +574,17 @@ def read_scenario(path: str | Path | None = None, overrides: list[str] | tuple[s
         p = Path(path)
         if not p.is_file():
             raise ConfigError(str(path), "scenario file not found")
-        source = p.read_text()
         try:
-            data = tomllib.loads(source)
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(str(path), f"TOML syntax error: {exc}") from exc
+            raw = p.read_bytes()
+        except OSError as exc:
+            raise ConfigError(str(path), f"cannot read: {exc.strerror or exc}") from exc
+        if len(raw) > MAX_SCENARIO_BYTES:
+            raise ConfigError(str(path), f"{len(raw)} bytes; a scenario is at most {MAX_SCENARIO_BYTES}")
+        try:
+            source = raw.decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise ConfigError(str(path), f"not UTF-8 text (byte {exc.start}): is it a scenario file?") from exc
+        data = _parse_toml(source, str(path))
         base_dir = p.resolve().parent
     for text in overrides:
         keys, value = parse_override(text)
@@ -519,4 +592,39 @@ def read_scenario(path: str | Path | None = None, overrides: list[str] | tuple[s
     if overrides:
         source += "\n# overrides\n" + "\n".join(f"# {o}" for o in overrides) + "\n"
     return parse_scenario(data, source=source, base_dir=base_dir)
+
+
+#: largest scenario file read [bytes] (a real one is a few kB; traces are separate files)
+MAX_SCENARIO_BYTES = 1 << 20
+#: deepest nesting of arrays and tables (waypoints are 2 deep; a table of tables 3)
+MAX_DEPTH = 16
+
+
+def _depth(v: Any, limit: int) -> int:
+    """Nesting depth of a parsed TOML value, iteratively (no recursion to exhaust)."""
+    stack = [(v, 0)]
+    worst = 0
+    while stack:
+        x, d = stack.pop()
+        worst = max(worst, d)
+        if worst > limit:
+            return worst
+        if isinstance(x, Mapping):
+            stack.extend((y, d + 1) for y in x.values())
+        elif isinstance(x, (list, tuple)):
+            stack.extend((y, d + 1) for y in x)
+    return worst
+
+
+def _parse_toml(text: str, where: str) -> dict[str, Any]:
+    """``tomllib.loads`` with every failure turned into one ConfigError naming ``where``."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(where, f"TOML syntax error: {exc}") from exc
+    except RecursionError:
+        raise ConfigError(where, f"nested too deep (at most {MAX_DEPTH} levels)") from None
+    if _depth(data, MAX_DEPTH) > MAX_DEPTH:
+        raise ConfigError(where, f"nested too deep (at most {MAX_DEPTH} levels)")
+    return data
 
