@@ -14,9 +14,11 @@ from __future__ import annotations
 
 import argparse
 import os
+import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 import uuid
 from pathlib import Path
@@ -25,7 +27,7 @@ import numpy as np
 from teleop.common.errors import TeleopError
 from teleop.common.runtime.scenario import load_scenario
 
-__all__ = ["add_arguments", "free_port", "run", "run_pair"]
+__all__ = ["Interrupted", "add_arguments", "free_port", "run", "run_pair"]
 
 
 def free_port() -> int:
@@ -66,15 +68,41 @@ def loopback_overrides(port: int, prefix: str) -> list[str]:
     ep = f'["tcp/127.0.0.1:{port}"]'
     return [f"transport.master_listen={ep}", "transport.master_connect=[]",
             "transport.slave_listen=[]", f"transport.slave_connect={ep}",
-            f'transport.key_prefix="{prefix}"', 'transport.mode="peer"', 'transport.zenoh_config=""']
+            f'transport.key_prefix="{prefix}"', 'transport.mode="peer"', 'transport.zenoh_config=""',
+            "transport.tls={}"]
+
+
+class Interrupted(TeleopError):
+    """The demo was stopped by a signal; both stations were stopped through their own
+    clean shutdown first (logs complete, sessions closed).
+
+    Attributes:
+        signum: the signal (``SIGINT``/``SIGTERM``); the exit code is ``128 + signum``.
+    """
+
+    def __init__(self, signum: int, text: str) -> None:
+        self.signum = signum
+        self.text = text
+        super().__init__(f"interrupted by {signal.Signals(signum).name}")
+
+
+#: wall time the stations get to shut down cleanly after a signal [s] (then SIGKILL)
+SHUTDOWN_GRACE_S = 20.0
 
 
 def run_pair(scenario_path: str | None, overrides: list[str], out: Path, *, timeout_s: float,
              quiet: bool = True) -> tuple[int, int, str]:
     """Starts slave and master processes and waits for both.
 
+    SIGINT or SIGTERM to this process is passed once to both stations (each in its own
+    session, so a terminal's Ctrl-C reaches them only through here): each closes its
+    log and its Zenoh session and exits; then :class:`Interrupted` is raised.
+
     Returns:
         (master exit code, slave exit code, their stderr joined).
+
+    Raises:
+        Interrupted: after a signal, once both stations have ended.
     """
     out.mkdir(parents=True, exist_ok=True)
     base = [sys.executable, "-m", "teleop"]
@@ -85,21 +113,48 @@ def run_pair(scenario_path: str | None, overrides: list[str], out: Path, *, time
         common += ["--set", o]
     common += ["--out", str(out)] + (["--quiet"] if quiet else [])
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    procs = {role: subprocess.Popen(base + [role] + common, stdout=subprocess.PIPE,
-                                    stderr=subprocess.PIPE, text=True, env=env)
-             for role in ("slave", "master")}
+    procs: dict[str, subprocess.Popen] = {}
+    stop: list[tuple[int, float]] = []  # (signal, when)
+
+    def forward(signum: int, frame: object) -> None:
+        if stop:  # once: a second Ctrl-C must not interrupt the stations' cleanup
+            return
+        stop.append((signum, time.monotonic()))
+        for p in procs.values():
+            if p.poll() is None:
+                p.send_signal(signum)
+
+    old = ({sig: signal.signal(sig, forward) for sig in (signal.SIGINT, signal.SIGTERM)}
+           if threading.current_thread() is threading.main_thread() else {})
     deadline = time.monotonic() + timeout_s
     outputs = {}
     try:
+        for role in ("slave", "master"):
+            if stop:
+                break
+            procs[role] = subprocess.Popen(base + [role] + common, stdout=subprocess.PIPE,
+                                           stderr=subprocess.PIPE, text=True, env=env,
+                                           start_new_session=True)
         for role, p in procs.items():
-            try:
-                o, e = p.communicate(timeout=max(1.0, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                p.terminate()
-                o, e = p.communicate(timeout=10)
-                e += f"\n{role}: terminated after {timeout_s:g} s"
+            while True:
+                limit = stop[0][1] + SHUTDOWN_GRACE_S if stop else deadline
+                try:
+                    o, e = p.communicate(timeout=max(0.05, min(0.5, limit - time.monotonic())))
+                    break
+                except subprocess.TimeoutExpired:
+                    if time.monotonic() < limit:
+                        continue
+                    if stop:
+                        p.kill()
+                        o, e = p.communicate(timeout=10)
+                        e += f"\n{role}: killed {SHUTDOWN_GRACE_S:g} s after the signal"
+                    else:
+                        p.terminate()
+                        o, e = p.communicate(timeout=10)
+                        e += f"\n{role}: terminated after {timeout_s:g} s"
+                    break
             outputs[role] = (o or "") + (e or "")
-            if p.returncode != 0:  # a failed station: stop its peer instead of waiting
+            if p.returncode != 0 and not stop:  # a failed station: stop its peer instead of waiting
                 for other in procs.values():
                     if other.poll() is None:
                         other.terminate()
@@ -108,7 +163,11 @@ def run_pair(scenario_path: str | None, overrides: list[str], out: Path, *, time
             if p.poll() is None:
                 p.kill()
                 p.wait()
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
     text = "\n".join(v for v in outputs.values() if v.strip())
+    if stop:
+        raise Interrupted(stop[0][0], text)
     return procs["master"].returncode, procs["slave"].returncode, text
 
 
@@ -126,6 +185,19 @@ def _arm_statuses(out: Path) -> dict[str, dict[str, int]]:
 
 
 def run(args: argparse.Namespace) -> int:
+    """``teleop demo``: 0, 2 on a bad scenario, 1 on a failed station, 130/143 when
+    stopped by SIGINT/SIGTERM (both stations shut down cleanly first)."""
+    try:
+        return _run(args)
+    except Interrupted as exc:
+        print(f"teleop demo: {exc}; both stations stopped, logs closed in {args.out}/", file=sys.stderr)
+        return 128 + exc.signum
+    except KeyboardInterrupt:  # before the stations started or after they ended
+        print("teleop demo: interrupted", file=sys.stderr)
+        return 130
+
+
+def _run(args: argparse.Namespace) -> int:
     from teleop.summary import summarize_run
 
     station = getattr(args, "station", None)

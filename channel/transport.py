@@ -14,6 +14,7 @@ endpoints that hand packets to each other's inbox.
 from __future__ import annotations
 
 import logging
+import sys
 import time
 from abc import ABC, abstractmethod
 from collections import deque
@@ -25,7 +26,7 @@ from teleop.common.scenario.config import TransportConfig
 from teleop.common.wire.messages import decode_control, encode_control
 from teleop.common.wire.ports import CTL_BYE, CTL_HELLO, Keys, peer_of
 
-__all__ = ["HandshakeError", "LoopbackPair", "Transport", "ZenohTransport", "zenoh_config"]
+__all__ = ["HandshakeError", "LoopbackPair", "Transport", "ZenohTransport", "warn_if_exposed", "zenoh_config"]
 
 log = logging.getLogger(__name__)
 
@@ -88,11 +89,19 @@ def zenoh_config(tc: TransportConfig, role: str, base_dir: str = ".") -> Any:
     Embedded default: peer mode, multicast scouting off, the master listening on
     ``master_listen`` and the slave connecting to ``slave_connect`` (loopback by default),
     so a run needs no router and finds no stranger. ``zenoh_config`` names a JSON5
-    file that replaces it (see ``deploy/``).
+    file that replaces it (see ``deploy/``). With ``[transport.tls]`` the authenticated
+    profile of :mod:`teleop.channel.security` goes on top of either: mutual TLS with the
+    role's certificate and access control keyed on the peer's certificate name (the
+    other station's; the router's in client mode).
+
+    Raises:
+        ConfigError: a missing or invalid file (``transport.zenoh_config``,
+            ``transport.tls.*``), checked before any session opens.
     """
     import json
 
     import zenoh
+    from teleop.channel.security import COMMON_NAMES, station_acl, tls_files, tls_link
 
     if tc.zenoh_config:
         path = Path(tc.zenoh_config)
@@ -101,19 +110,53 @@ def zenoh_config(tc: TransportConfig, role: str, base_dir: str = ".") -> Any:
         if not path.is_file():
             raise ConfigError("transport.zenoh_config", f"file not found: {path}")
         try:
-            return zenoh.Config.from_file(str(path))
+            conf = zenoh.Config.from_file(str(path))
         except Exception as exc:  # zenoh raises ZError
             raise ConfigError("transport.zenoh_config", f"invalid Zenoh config {path}: {exc}") from exc
-    conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps(tc.mode))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    if role == "master":
-        listen, connect = list(tc.master_listen), list(tc.master_connect)
     else:
-        listen, connect = list(tc.slave_listen), list(tc.slave_connect)
-    conf.insert_json5("listen/endpoints", json.dumps(listen))
-    conf.insert_json5("connect/endpoints", json.dumps(connect))
+        conf = zenoh.Config()
+        conf.insert_json5("mode", json.dumps(tc.mode))
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        if role == "master":
+            listen, connect = list(tc.master_listen), list(tc.master_connect)
+        else:
+            listen, connect = list(tc.slave_listen), list(tc.slave_connect)
+        conf.insert_json5("listen/endpoints", json.dumps(listen))
+        conf.insert_json5("connect/endpoints", json.dumps(connect))
+    if tc.tls.enabled:
+        ca, cert, key = tls_files(tc.tls, role, base_dir)
+        mode = (json.loads(conf.get_json("mode")) or "peer") if tc.zenoh_config else tc.mode
+        peer_cn = COMMON_NAMES["router" if mode == "client" else peer_of(role)]
+        try:
+            conf.insert_json5("transport/link/tls", json.dumps(tls_link(ca, cert, key)))
+            conf.insert_json5("access_control", json.dumps(station_acl(role, tc.key_prefix, peer_cn)))
+        except Exception as exc:  # zenoh raises ZError
+            raise ConfigError("transport.tls", f"rejected by Zenoh: {exc}") from exc
     return conf
+
+
+def warn_if_exposed(conf: Any, role: str) -> list[str]:
+    """Says loudly (stderr and the log) when a station listens beyond loopback without
+    TLS: anybody on that network could then talk to it. Returns those endpoints."""
+    import json
+
+    from teleop.channel.security import insecure_endpoints
+
+    try:
+        listen = json.loads(conf.get_json("listen/endpoints"))
+        mode = json.loads(conf.get_json("mode")) or "peer"
+    except Exception:  # noqa: BLE001  (a config without the key listens nowhere we know)
+        return []
+    if isinstance(listen, dict):  # per-mode form {router: [...], peer: [...]}
+        listen = listen.get(mode) or []
+    exposed = insecure_endpoints([str(ep) for ep in listen or []])
+    if exposed:
+        text = (f"WARNING: the {role} listens on {', '.join(exposed)} beyond loopback WITHOUT TLS: "
+                f"anyone on that network can connect and send states. Use the authenticated "
+                f"profile ([transport.tls], teleop certs; see README 'Two machines, authenticated').")
+        log.warning("%s", text)
+        print(f"teleop {role}: {text}", file=sys.stderr, flush=True)
+    return exposed
 
 
 class ZenohTransport(Transport):
@@ -134,6 +177,7 @@ class ZenohTransport(Transport):
         self.role = role
         self.keys = keys
         conf = zenoh_config(tc, role, base_dir)
+        warn_if_exposed(conf, role)
         self.session = zenoh.open(conf)
         try:
             cc = zenoh.CongestionControl.BLOCK if lockstep else zenoh.CongestionControl.DROP

@@ -114,8 +114,15 @@ def run_station_cli(role: str, args: argparse.Namespace) -> int:
         from teleop.common.runtime.node import StationNode
 
         StationNode(role, scenario, send=lambda b: None, schedule="stamp").close()
+        from teleop.channel.transport import zenoh_config
+
+        zenoh_config(scenario.transport, role, scenario.base_dir)  # TLS files, JSON5 file
     except TeleopError as exc:
         print(f"teleop {role}: error: {exc}", file=sys.stderr)
+        return 2
+    except Exception as exc:  # noqa: BLE001  (a bad scenario ends in a message, not a traceback)
+        print(f"teleop {role}: error: {args.scenario or 'scenario'}: {type(exc).__name__}: {exc}",
+              file=sys.stderr)
         return 2
     try:
         report = run_station(role, scenario, args.out)
