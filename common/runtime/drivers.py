@@ -18,6 +18,7 @@
 from __future__ import annotations
 
 import gc
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -28,7 +29,7 @@ from teleop.common.errors import TeleopError
 from teleop.common.runtime.node import StationNode
 from teleop.common.wire.messages import Message
 
-__all__ = ["LockstepInbox", "LockstepTimeout", "LoopStats", "lockstep_loop", "realtime_loop"]
+__all__ = ["LockstepInbox", "LockstepTimeout", "LogHistogram", "LoopStats", "lockstep_loop", "realtime_loop"]
 
 
 class LockstepTimeout(TeleopError, TimeoutError):
@@ -67,35 +68,67 @@ class LockstepInbox:
         self._queue = keep
 
 
+class LogHistogram:
+    """Quantiles of a run-long stream of durations in constant memory.
+
+    Log-spaced bins of 1 % relative width from ``lo`` to ``hi`` (values outside are
+    clamped into the end bins; the exact maximum is kept apart), so memory stays flat
+    however long the run and a quantile is within 1 % of the exact one.
+    """
+
+    def __init__(self, lo: float = 1e-8, hi: float = 100.0, rel: float = 0.01) -> None:
+        self.lo = lo
+        self._inv_log = 1.0 / math.log1p(rel)
+        self._base = (1.0 + rel)
+        self.counts = np.zeros(int(math.log(hi / lo) * self._inv_log) + 2, dtype=np.int64)
+        self.n = 0
+        self.max = 0.0
+
+    def add(self, x: float) -> None:
+        x = abs(x)
+        if x > self.max:
+            self.max = x
+        i = int(math.log(x / self.lo) * self._inv_log) + 1 if x > self.lo else 0
+        self.counts[min(i, len(self.counts) - 1)] += 1
+        self.n += 1
+
+    def quantile(self, q: float) -> float:
+        """The ``q`` quantile (0..1), 0 when empty; the upper edge of its bin, at most the max."""
+        if self.n == 0:
+            return 0.0
+        i = int(np.searchsorted(np.cumsum(self.counts), q * self.n, side="left"))
+        return min(self.max, self.lo * self._base ** i) if i > 0 else min(self.max, self.lo)
+
+
 @dataclass
 class LoopStats:
-    """Timing of a run.
+    """Timing of a run, in constant memory (the per-step figures are in the log's
+    ``/loop`` topic; here only their distributions).
 
     Attributes:
         steps: control steps run.
         wall_s: wall time of the loop [s].
         deadline_misses: steps that ended after their period (real time).
-        step_times: duration of each step's work [s].
-        period_errors: start of each step minus its target [s] (real time).
+        step_times: distribution of each step's work [s].
+        period_errors: distribution of |start of each step minus its target| [s] (real time).
         waits: time spent waiting for the peer [s] (lockstep).
     """
 
     steps: int = 0
     wall_s: float = 0.0
     deadline_misses: int = 0
-    step_times: list[float] = field(default_factory=list)
-    period_errors: list[float] = field(default_factory=list)
+    step_times: LogHistogram = field(default_factory=LogHistogram)
+    period_errors: LogHistogram = field(default_factory=LogHistogram)
     waits: float = 0.0
 
     def as_dict(self) -> dict[str, Any]:
-        st = np.array(self.step_times) if self.step_times else np.zeros(1)
-        pe = np.abs(np.array(self.period_errors)) if self.period_errors else np.zeros(1)
+        st, pe = self.step_times, self.period_errors
         return {"steps": self.steps, "wall_s": self.wall_s, "deadline_misses": self.deadline_misses,
                 "deadline_miss_ratio": self.deadline_misses / max(1, self.steps),
-                "step_time_p50_s": float(np.percentile(st, 50)),
-                "step_time_p99_s": float(np.percentile(st, 99)),
-                "period_jitter_p99_s": float(np.percentile(pe, 99)),
-                "period_jitter_max_s": float(pe.max()), "wait_s": self.waits,
+                "step_time_p50_s": st.quantile(0.5),
+                "step_time_p99_s": st.quantile(0.99),
+                "period_jitter_p99_s": pe.quantile(0.99),
+                "period_jitter_max_s": pe.max, "wait_s": self.waits,
                 "steps_per_s": self.steps / self.wall_s if self.wall_s > 0 else 0.0}
 
 
@@ -133,7 +166,7 @@ def lockstep_loop(node: StationNode, transport: Transport, *, timeout_s: float) 
         inbox.admit_until(t_ns)
         s0 = time.perf_counter()
         node.step()
-        stats.step_times.append(time.perf_counter() - s0)
+        stats.step_times.add(time.perf_counter() - s0)
         stats.steps += 1
     stats.wall_s = time.perf_counter() - t_start
     return stats
@@ -190,8 +223,8 @@ def realtime_loop(node: StationNode, transport: Transport, *, spin_s: float = 8e
         s1 = clock()
         miss = s1 > target + period
         err = (s0 - target) * 1e-9
-        stats.step_times.append((s1 - s0) * 1e-9)
-        stats.period_errors.append(err)
+        stats.step_times.add((s1 - s0) * 1e-9)
+        stats.period_errors.add(err)
         stats.deadline_misses += miss
         stats.steps += 1
         rec.write("/loop", (k + 1) * period, {"t": (k + 1) * period * 1e-9, "step_time": (s1 - s0) * 1e-9,
