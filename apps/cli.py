@@ -21,6 +21,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "tune": ("teleop.tune", "Llewellyn tuning and stability certificate (Sec. 4.4-4.5)"),
     "matrix": ("teleop.matrix", "run a delay-injection test matrix"),
     "certs": ("teleop.certs", "make a CA and master/slave/router certificates (authenticated runs)"),
+    "router": ("teleop.router", "run a Zenoh router from a JSON5 config (stand-in for zenohd)"),
 }
 
 

@@ -130,6 +130,7 @@ def zenoh_config(tc: TransportConfig, role: str, base_dir: str = ".") -> Any:
         try:
             conf.insert_json5("transport/link/tls", json.dumps(tls_link(ca, cert, key)))
             conf.insert_json5("access_control", json.dumps(station_acl(role, tc.key_prefix, peer_cn)))
+            conf.insert_json5("scouting/gossip/enabled", "false")  # tell nobody about the peer
         except Exception as exc:  # zenoh raises ZError
             raise ConfigError("transport.tls", f"rejected by Zenoh: {exc}") from exc
     return conf
