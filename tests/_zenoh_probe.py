@@ -62,7 +62,7 @@ def attack(endpoint: str, prefix: str, tag: str, ca: str, cert: str, key: str) -
         for role in ("master", "slave"):
             s.declare_subscriber(f"{prefix}/{role}/**", count)
         time.sleep(1.5)
-        peers = len(list(s.info.peers_zid()))
+        peers = len(list(s.info.peers_zid())) + len(list(s.info.routers_zid()))
         for _ in range(5):
             for role in ("master", "slave"):
                 for kind in ("state", "ctl"):

@@ -238,3 +238,84 @@ def test_authenticated_run_completes_between_namespaces(namespaces, tmp_path: Pa
         rep = json.loads((tmp_path / f"{role}.json").read_text())
         assert rep["channel"]["delivered"] > 100 and rep["channel"]["rejected"] == 0
         assert is_complete(tmp_path / f"{role}.mcap")
+
+
+def test_router_profile_between_namespaces(namespaces, tmp_path: Path) -> None:
+    """The router profile: ``teleop router -c deploy/zenoh/router.json5`` in one
+    namespace, both stations its clients from the other. During the run a certificate
+    of another name and the master's certificate put junk on every key: only the
+    master certificate's puts on the master's state key reach the slave (rejected
+    there as malformed: the control that the attackers were connected); nothing
+    reaches the master."""
+    make_certs(tmp_path / "certs", hosts=[ADDR[0]])
+    client = (REPO / "deploy" / "zenoh" / "client.json5").read_text().replace(
+        "tls/192.0.2.1:7447", f"tls/{ADDR[0]}:7447")
+    (tmp_path / "client.json5").write_text(client)
+    scenario = tmp_path / "router.toml"
+    scenario.write_text(f"""
+[scenario]
+duration = 8.0
+clock = "realtime"
+[master.operator]
+start_delay = 0.2
+approach_time = 1.0
+hold_time = 2.5
+release_time = 1.0
+[transport]
+zenoh_config = "client.json5"
+key_prefix = "teleop/lab"
+tls = {{ ca = "certs/ca.pem" }}
+""")
+    router = _in(NS[0], "-m", "teleop", "router", "-c", str(REPO / "deploy" / "zenoh" / "router.json5"),
+                 cwd=tmp_path)
+    try:
+        assert "listening" in router.stdout.readline(), router.stderr.read()
+        out = tmp_path / "out"
+        slave = _in(NS[1], "-m", "teleop", "slave", "-s", str(scenario), "--out", str(out), "--quiet")
+        master = _in(NS[1], "-m", "teleop", "master", "-s", str(scenario), "--out", str(out), "--quiet")
+        _wait_running(out / "slave.mcap", "/slave/state", slave)
+        c = tmp_path / "certs"
+        ep = f"tls/{ADDR[0]}:7447"
+        attackers = {tag: _in(NS[1], str(PROBE), "attack", ep, "teleop/lab", tag, str(c / "ca.pem"),
+                              str(c / f"{name}.pem"), str(c / f"{name}.key"))
+                     for tag, name in (("other_name", "router"), ("master_cert", "master"))}
+        res = {}
+        for tag, p in attackers.items():
+            o, e = p.communicate(timeout=60)
+            assert p.returncode == 0, e
+            res[tag] = json.loads(o.strip().splitlines()[-1])
+        for p in (master, slave):
+            o, e = p.communicate(timeout=90)
+            assert p.returncode == 0, e
+    finally:
+        router.send_signal(15)
+        router.communicate(timeout=30)
+    assert router.returncode == 143
+    for tag in ("other_name", "master_cert"):
+        assert res[tag]["peers"] == 1, res  # connected to the router ...
+        assert res[tag]["heard"] == 0, res  # ... which gave it nothing
+    reps = {role: json.loads((out / f"{role}.json").read_text()) for role in ("master", "slave")}
+    for role, rep in reps.items():
+        assert rep["channel"]["delivered"] > 500, rep
+        assert is_complete(out / f"{role}.mcap")
+    assert reps["master"]["channel"]["rejected"] == 0, reps["master"]  # nobody on the slave's keys
+    # 5 puts of the master certificate on master/state: allowed by the router (it is
+    # the master's certificate), rejected by the slave's codec; the other name: none.
+    assert reps["slave"]["channel"]["rejected"] == 5, reps["slave"]
+
+
+def _wait_running(path: Path, topic: str, proc: subprocess.Popen, timeout: float = 60.0) -> None:
+    import time
+
+    from teleop.common.runtime.mcaplog import read_topic_arrays
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, proc.communicate()
+        try:
+            if len(read_topic_arrays(path, topic).get("t", [])) > 100:
+                return
+        except Exception:  # not there yet, or being written
+            pass
+        time.sleep(0.2)
+    raise AssertionError(f"{path} did not start")
