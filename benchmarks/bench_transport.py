@@ -17,7 +17,19 @@ Prints, on this machine, side by side in one run:
 Targets (issue 2): added latency p50 <= 200 us, p99 <= 1 ms; 99.9 % delivered within
 1 ms of schedule; lockstep >= 2000 steps/s; real-time deadline misses <= 0.1 %.
 
-Usage: ``.venv/bin/python benchmarks/bench_transport.py [--seconds 10]``
+With ``--tls`` (issue 10) it prints instead, in one run:
+
+5. the one-way latency of 1 above over plaintext TCP and over the authenticated
+   profile (mutual TLS plus access control, certificates of ``teleop certs``), side by
+   side, and what TLS adds at p50 (target: p99 below 1 ms, TLS adding at most 30 % at
+   p50);
+6. resident memory (VmRSS) of both station processes over a real-time run of
+   ``--minutes`` (default 10) of the default scenario over the authenticated profile,
+   sampled every 5 s: growth from the end of the first minute (warm-up: imports, JIT
+   caches, the first log chunks) to the end, and the fitted slope (target: growth
+   below 2 MiB over 10 minutes).
+
+Usage: ``.venv/bin/python benchmarks/bench_transport.py [--seconds 10] [--tls [--minutes 10]]``
 """
 
 from __future__ import annotations
@@ -44,9 +56,15 @@ from teleop.runner import run_inprocess
 LIMITS = {"position": 10.0, "velocity": 50.0, "force": 1e5}
 
 
-def latency_peer(role: str, port: int, prefix: str, seconds: float, out: str) -> None:
-    """One side of the latency test (run in its own process)."""
-    sc = load_scenario(None, loopback_overrides(port, prefix))
+def tls_overrides(ca: str, port: int) -> list[str]:
+    """The authenticated profile on loopback (after :func:`loopback_overrides`)."""
+    ep = f'["tls/127.0.0.1:{port}"]'
+    return [f"transport.master_listen={ep}", f"transport.slave_connect={ep}", f'transport.tls={{ca="{ca}"}}']
+
+
+def latency_peer(role: str, port: int, prefix: str, seconds: float, out: str, ca: str = "") -> None:
+    """One side of the latency test (run in its own process); ``ca``: over mTLS."""
+    sc = load_scenario(None, loopback_overrides(port, prefix) + (tls_overrides(ca, port) if ca else []))
     send_type, recv_type = (MASTER_STATE, SLAVE_STATE) if role == "master" else (SLAVE_STATE, MASTER_STATE)
     codec = MessageCodec(dof=1, send_type=send_type, recv_type=recv_type, limits=LIMITS)
     fields = {"x_m": [0.1], "v_m": [0.0], "F_h": [1.0], "F_ed": [0.0]} if role == "master" else \
@@ -90,26 +108,100 @@ def pct(x: np.ndarray) -> str:
     return f"p50 {np.percentile(x, 50) * 1e6:8.1f} us   p99 {np.percentile(x, 99) * 1e6:8.1f} us   max {x.max() * 1e6:8.1f} us"
 
 
+def latency_pair(seconds: float, tmp: Path, ca: str) -> dict[str, np.ndarray]:
+    """Runs both latency peers (plaintext, or mTLS with ``ca``); latencies by receiver."""
+    port, prefix = free_port(), f"teleop/bench-{uuid.uuid4().hex[:6]}"
+    tag = "tls" if ca else "tcp"
+    procs = [subprocess.Popen([sys.executable, __file__, "--seconds", str(seconds), "--peer", role,
+                               str(port), prefix, str(tmp / f"lat-{tag}-{role}.json"), ca])
+             for role in ("slave", "master")]
+    for p in procs:
+        p.wait(timeout=seconds + 60)
+        assert p.returncode == 0, f"latency peer failed ({tag})"
+    return {role: np.array(json.loads((tmp / f"lat-{tag}-{role}.json").read_text()))
+            for role in ("master", "slave")}
+
+
+def _rss_mib(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024.0
+    raise RuntimeError(f"no VmRSS for {pid}")
+
+
+def memory_run(minutes: float, tmp: Path, ca: str) -> dict[str, np.ndarray]:
+    """Both stations in real time for ``minutes`` over mTLS; (t [s], RSS [MiB]) per role."""
+    import os
+
+    port = free_port()
+    ov = [f"scenario.duration={minutes * 60.0}", 'scenario.clock="realtime"',
+          *loopback_overrides(port, f"teleop/bench-mem-{uuid.uuid4().hex[:6]}"), *tls_overrides(ca, port)]
+    cmd = [sys.executable, "-m", "teleop"]
+    args = [a for o in ov for a in ("--set", o)] + ["--out", str(tmp / "mem"), "--quiet"]
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    procs = {r: subprocess.Popen([*cmd, r, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                 env=env) for r in ("slave", "master")}
+    samples: dict[str, list[tuple[float, float]]] = {r: [] for r in procs}
+    t0 = time.monotonic()
+    while all(p.poll() is None for p in procs.values()):
+        for r, p in procs.items():
+            try:
+                samples[r].append((time.monotonic() - t0, _rss_mib(p.pid)))
+            except (OSError, RuntimeError):  # ending
+                pass
+        time.sleep(5.0)
+    for r, p in procs.items():
+        out, err = p.communicate(timeout=120)
+        assert p.returncode == 0, f"{r}: {err}"
+    return {r: np.array(v) for r, v in samples.items()}
+
+
+def bench_tls(args: argparse.Namespace, tmp: Path) -> None:
+    from teleop.certs import make_certs
+
+    ca = str(make_certs(tmp / "certs")["ca"])
+    # 5. added one-way latency, plaintext then mTLS + access control, same run
+    plain = latency_pair(args.seconds, tmp, "")
+    tls = latency_pair(args.seconds, tmp, ca)
+    for role in ("master", "slave"):
+        a, b = plain[role], tls[role]
+        add = (np.percentile(b, 50) / np.percentile(a, 50) - 1.0) * 100
+        print(f"latency to {role:6s} plaintext ({len(a)}): {pct(a)}")
+        print(f"latency to {role:6s} mTLS+ACL  ({len(b)}): {pct(b)}   TLS adds {add:+.1f} % at p50")
+    # 6. resident memory of both stations over a long real-time run, authenticated
+    print(f"# memory: both stations, real time, {args.minutes:g} min over mTLS (sampled every 5 s)")
+    mem = memory_run(args.minutes, tmp, ca)
+    for role, m in mem.items():
+        t, rss = m[:, 0], m[:, 1]
+        warm = t >= min(60.0, t[-1] / 2)
+        slope = np.polyfit(t[warm], rss[warm], 1)[0] * 60.0 if warm.sum() > 2 else float("nan")
+        print(f"RSS {role:6s}: start {rss[0]:.1f} MiB, after warm-up {rss[warm][0]:.1f} MiB, end {rss[-1]:.1f} "
+              f"MiB, max {rss.max():.1f} MiB; growth after warm-up {rss[-1] - rss[warm][0]:+.2f} MiB over "
+              f"{(t[-1] - t[warm][0]) / 60:.1f} min (slope {slope:+.3f} MiB/min -> "
+              f"{slope * 10:+.2f} MiB per 10 min)")
+    (tmp / "memory.json").write_text(json.dumps({r: m.tolist() for r, m in mem.items()}))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=10.0)
-    ap.add_argument("--peer", nargs=4, help=argparse.SUPPRESS)
+    ap.add_argument("--tls", action="store_true", help="mTLS vs plaintext latency, and memory over a long run")
+    ap.add_argument("--minutes", type=float, default=10.0, help="with --tls: length of the memory run [min]")
+    ap.add_argument("--peer", nargs=5, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.peer:
-        role, port, prefix, out = args.peer
-        latency_peer(role, int(port), prefix, args.seconds, out)
+        role, port, prefix, out, ca = args.peer
+        latency_peer(role, int(port), prefix, args.seconds, out, ca)
         return
     tmp = Path(tempfile.mkdtemp(prefix="bench-transport-"))
     print(f"# bench_transport: {args.seconds:g} s per phase, results in {tmp}")
+    if args.tls:
+        bench_tls(args, tmp)
+        return
 
     # 1. added one-way latency, 1 kHz both ways
     port, prefix = free_port(), f"teleop/bench-{uuid.uuid4().hex[:6]}"
-    procs = [subprocess.Popen([sys.executable, __file__, "--seconds", str(args.seconds), "--peer", role,
-                               str(port), prefix, str(tmp / f"lat-{role}.json")]) for role in ("slave", "master")]
-    for p in procs:
-        p.wait(timeout=args.seconds + 60)
-    for role in ("master", "slave"):
-        lat = np.array(json.loads((tmp / f"lat-{role}.json").read_text()))
+    for role, lat in latency_pair(args.seconds, tmp, "").items():
         print(f"added latency, to {role:6s} ({len(lat)} packets): {pct(lat)}")
 
     # 2.-3. real-time run at 1 kHz both ways, constant 50 ms delay

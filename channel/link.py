@@ -48,6 +48,11 @@ __all__ = ["Link", "LinkStats"]
 EventSink = Callable[[dict[str, Any]], None]
 
 
+#: sequence numbers kept for the duplicate check (memory stays flat over long runs): a
+#: packet this far behind the newest counts as a duplicate (8 s of reordering at 1 kHz)
+SEEN_WINDOW = 8192
+
+
 @dataclass
 class LinkStats:
     """Counters of one direction, as seen by its receiver."""
@@ -150,15 +155,15 @@ class Link:
     def admit(self, msg: Message, arrival_ns: int) -> None:
         """Duplicate check, loss model and delay model for one valid message."""
         seq = msg.seq
-        if seq in self._seen or seq <= self._seen_max - 100_000:
+        if seq in self._seen or seq <= self._seen_max - SEEN_WINDOW:
             self.stats.duplicate += 1
             self._event(arrival_ns, "duplicate", seq, msg.t, float("nan"), float("nan"))
             return
         self._seen.add(seq)
         if seq > self._seen_max:
             self._seen_max = seq
-            if len(self._seen) > 200_000:
-                floor = seq - 100_000
+            if len(self._seen) > 2 * SEEN_WINDOW:
+                floor = seq - SEEN_WINDOW
                 self._seen = {s for s in self._seen if s > floor}
         if self.loss.lost(seq):
             self.stats.dropped += 1
