@@ -218,6 +218,11 @@ def _run(args: argparse.Namespace) -> int:
     except TeleopError as exc:
         print(f"teleop demo: error: {exc}", file=sys.stderr)
         return 2
+    except (KeyboardInterrupt, Interrupted):
+        raise
+    except Exception as exc:  # noqa: BLE001  (a bad scenario ends in a message, not a traceback)
+        print(f"teleop demo: error: {args.scenario or 'scenario'}: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 2
     out = Path(args.out)
     print(f"teleop demo: {scenario.scenario.name}, scheme {scenario.scheme_name}, {args.clock}, "
           f"{scenario.scenario.duration:g} s -> {out}/")

@@ -21,7 +21,7 @@ With ``--tls`` (issue 10) it prints instead, in one run:
 
 5. the one-way latency of 1 above over plaintext TCP and over the authenticated
    profile (mutual TLS plus access control, certificates of ``teleop certs``), side by
-   side, and what TLS adds at p50 (target: p99 below 1 ms, TLS adding at most 30 % at
+   side (``--rounds`` alternating rounds sharing ``--seconds``), and what TLS adds at p50 (target: p99 below 1 ms, TLS adding at most 30 % at
    p50);
 6. resident memory (VmRSS) of both station processes over a real-time run of
    ``--minutes`` (default 10) of the default scenario over the authenticated profile,
@@ -160,9 +160,16 @@ def bench_tls(args: argparse.Namespace, tmp: Path) -> None:
     from teleop.certs import make_certs
 
     ca = str(make_certs(tmp / "certs")["ca"])
-    # 5. added one-way latency, plaintext then mTLS + access control, same run
-    plain = latency_pair(args.seconds, tmp, "")
-    tls = latency_pair(args.seconds, tmp, ca)
+    # 5. added one-way latency, plaintext and mTLS + access control alternating in
+    # rounds (a load change on a shared machine then biases neither)
+    plain: dict[str, list[np.ndarray]] = {"master": [], "slave": []}
+    tls: dict[str, list[np.ndarray]] = {"master": [], "slave": []}
+    for _ in range(args.rounds):
+        for acc, c in ((plain, ""), (tls, ca)):
+            for role, lat in latency_pair(args.seconds / args.rounds, tmp, c).items():
+                acc[role].append(lat)
+    plain = {r: np.concatenate(v) for r, v in plain.items()}
+    tls = {r: np.concatenate(v) for r, v in tls.items()}
     for role in ("master", "slave"):
         a, b = plain[role], tls[role]
         add = (np.percentile(b, 50) / np.percentile(a, 50) - 1.0) * 100
@@ -187,6 +194,7 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--tls", action="store_true", help="mTLS vs plaintext latency, and memory over a long run")
     ap.add_argument("--minutes", type=float, default=10.0, help="with --tls: length of the memory run [min]")
+    ap.add_argument("--rounds", type=int, default=4, help="with --tls: alternating plaintext/TLS latency rounds")
     ap.add_argument("--peer", nargs=5, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.peer:
