@@ -156,7 +156,8 @@ def warn_if_exposed(conf: Any, role: str) -> list[str]:
                 f"anyone on that network can connect and send states. Use the authenticated "
                 f"profile ([transport.tls], teleop certs; see README 'Two machines, authenticated').")
         log.warning("%s", text)
-        print(f"teleop {role}: {text}", file=sys.stderr, flush=True)
+        if not logging.getLogger().hasHandlers():  # nobody would see the log record
+            print(f"teleop {role}: {text}", file=sys.stderr, flush=True)
     return exposed
 
 

@@ -81,13 +81,23 @@ def test_tls_keys_validated_naming_the_key(tmp_path: Path, capsys) -> None:
     assert not (tmp_path / "o" / "master.mcap").exists()
 
 
-def test_plaintext_beyond_loopback_warns(capsys) -> None:
+def test_plaintext_beyond_loopback_warns(caplog) -> None:
     sc = load_scenario(None, ['transport.master_listen=["tcp/0.0.0.0:7447"]'])
     assert warn_if_exposed(zenoh_config(sc.transport, "master", sc.base_dir), "master") == ["tcp/0.0.0.0:7447"]
-    assert "WITHOUT TLS" in capsys.readouterr().err
+    assert "WITHOUT TLS" in caplog.text and caplog.records[-1].levelname == "WARNING"
+    caplog.clear()
     sc = load_scenario(None, [])  # the loopback demo default: quiet
     assert warn_if_exposed(zenoh_config(sc.transport, "master", sc.base_dir), "master") == []
-    assert capsys.readouterr().err == ""
+    assert caplog.text == ""
+
+
+def test_plaintext_station_warns_on_stderr_at_start(tmp_path: Path) -> None:
+    """A real station process (no peer: it gives up after its start-up timeout)."""
+    p = subprocess.run([sys.executable, "-m", "teleop", "master", "--quiet", "--out", str(tmp_path),
+                        "--set", 'transport.master_listen=["tcp/0.0.0.0:0"]',
+                        "--set", "transport.startup_timeout=0.5"], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 1, p.stderr  # no slave answered
+    assert "WITHOUT TLS" in p.stderr and "tcp/0.0.0.0:0" in p.stderr
     assert insecure_endpoints(["tcp/[::1]:1", "tcp/localhost:2", "tls/0.0.0.0:3", "udp/10.1.2.3:4"]) \
         == ["udp/10.1.2.3:4"]
 
