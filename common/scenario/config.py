@@ -79,7 +79,7 @@ file (each uses its part). Its tables and keys, with units and defaults (the def
     #                        # slave_cert, slave_key default to ROLE.pem/ROLE.key beside ca
 
     [log]
-    chunk_size = 1048576     # MCAP chunk [bytes] (each closed chunk keeps an index entry
+    chunk_size = 262144      # MCAP chunk [bytes] (each closed chunk keeps an index entry
                              # in memory until the footer: few, large chunks keep it flat)
     flush_interval = 0.5     # realtime runs: a chunk at least this often [s]
 
@@ -293,7 +293,7 @@ class TransportConfig:
 class LogConfig:
     """``[log]``: MCAP chunking."""
 
-    chunk_size: int = field(default=1 << 20, metadata={"lo": 1024, "hi": 1 << 26})
+    chunk_size: int = field(default=1 << 18, metadata={"lo": 1024, "hi": 1 << 26})
     flush_interval: float = _f(0.5, lo=1e-3, hi=3600.0, doc="[s]")
 
 
