@@ -60,6 +60,8 @@ def station_overrides(station: str | None) -> list[str]:
     if station is None:
         return []
     out = [f'master.kind="{station}"', f'slave.kind="{station}"']
+    if station == "ideal":  # the ideal kind takes no options (an arm scenario's are dropped)
+        out += ["master.options={}", "slave.options={}"]
     return out + (["scenario.dof=3"] if station == "arm" else [])
 
 

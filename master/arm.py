@@ -51,9 +51,6 @@ class ArmMaster(MasterStation):
             ``master.operator.mass``, ``master.options.<key>``).
     """
 
-    #: reads ``[master.options]`` (:class:`~teleop.common.stations.arm.ArmOptions`)
-    takes_options = True
-
     def __init__(self, scenario: Scenario) -> None:
         from teleop.common.stations.arm_view import prepare_offscreen_gl
 

@@ -30,6 +30,9 @@ __all__ = ["IdealMaster", "MASTER_STATIONS", "make_master_station"]
 class IdealMaster(MasterStation):
     """The master impedance (4.5) driven by the operator model."""
 
+    #: the ideal station has no ``[master.options]``; junk there is refused, not ignored
+    takes_options = False
+
     def __init__(self, scenario: Scenario) -> None:
         imp, op = scenario.impedance, scenario.master.operator
         self.dof = scenario.scenario.dof
@@ -97,7 +100,7 @@ def make_master_station(scenario: Scenario) -> MasterStation:
         raise ConfigError("master.kind", f"unknown station kind {kind!r}; known: {', '.join(sorted(MASTER_STATIONS))}")
     cls = MASTER_STATIONS[kind]
     options = scenario.master.options
-    if options and not getattr(cls, "takes_options", False):
+    if options and not getattr(cls, "takes_options", True):
         raise ConfigError(f"master.options.{next(iter(options))}",
                           f"station kind {kind!r} takes no options (remove [master.options])")
     return cls(scenario)

@@ -53,9 +53,6 @@ class ArmSlave(SlaveStation):
             ``slave.options.<key>``).
     """
 
-    #: reads ``[slave.options]`` (:class:`~teleop.common.stations.arm.ArmOptions`)
-    takes_options = True
-
     def __init__(self, scenario: Scenario) -> None:
         from teleop.common.stations.arm_view import prepare_offscreen_gl
 

@@ -32,6 +32,9 @@ __all__ = ["IdealSlave", "SLAVE_STATIONS", "make_slave_station"]
 class IdealSlave(SlaveStation):
     """The slave impedance (4.10)-(4.12) in contact with a wall."""
 
+    #: the ideal station has no ``[slave.options]``; junk there is refused, not ignored
+    takes_options = False
+
     def __init__(self, scenario: Scenario) -> None:
         imp = scenario.impedance
         self.dof = scenario.scenario.dof
@@ -100,7 +103,7 @@ def make_slave_station(scenario: Scenario) -> SlaveStation:
         raise ConfigError("slave.kind", f"unknown station kind {kind!r}; known: {', '.join(sorted(SLAVE_STATIONS))}")
     cls = SLAVE_STATIONS[kind]
     options = scenario.slave.options
-    if options and not getattr(cls, "takes_options", False):
+    if options and not getattr(cls, "takes_options", True):
         raise ConfigError(f"slave.options.{next(iter(options))}",
                           f"station kind {kind!r} takes no options (remove [slave.options])")
     return cls(scenario)

@@ -186,7 +186,8 @@ def sec47(tmp_path_factory) -> dict[str, object]:
                      "late_force_std": float(F[late].std()),
                      "approach_tracking_rms": float(np.sqrt(np.mean((s["x_s"] - s["x_ref"])[:first] ** 2))),
                      "delays": r.slave.recorder.columns("/channel/rx")["injected_delay"]}
-    ideal = scenario('master.kind="ideal"', 'slave.kind="ideal"', "slave.substep=5e-5")
+    ideal = scenario('master.kind="ideal"', 'slave.kind="ideal"', "slave.substep=5e-5",
+                     "master.options={}", "slave.options={}")  # the ideal kind takes no options
     ri = run_inprocess(ideal)
     out["ideal"] = run_metrics(ideal, ri.master.recorder.columns("/master/state"),
                                ri.slave.recorder.columns("/slave/state"))
