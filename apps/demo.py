@@ -21,6 +21,7 @@ import sys
 import threading
 import time
 import uuid
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -88,6 +89,23 @@ class Interrupted(TeleopError):
         super().__init__(f"interrupted by {signal.Signals(signum).name}")
 
 
+def _parent_death_signal() -> Callable[[], None] | None:
+    """A pre-exec hook (Linux): the child gets SIGTERM when the parent dies, even by
+    SIGKILL, so a station never outlives its demo (it then shuts down cleanly). libc's
+    ``prctl`` is looked up here, in the parent: the hook itself only calls it."""
+    if not sys.platform.startswith("linux"):
+        return None
+    import ctypes
+
+    prctl = ctypes.CDLL(None, use_errno=True).prctl
+    PR_SET_PDEATHSIG = 1
+
+    def hook() -> None:
+        prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
+
+    return hook
+
+
 #: wall time the stations get to shut down cleanly after a signal [s] (then SIGKILL)
 SHUTDOWN_GRACE_S = 20.0
 
@@ -130,13 +148,14 @@ def run_pair(scenario_path: str | None, overrides: list[str], out: Path, *, time
            if threading.current_thread() is threading.main_thread() else {})
     deadline = time.monotonic() + timeout_s
     outputs = {}
+    pdeath = _parent_death_signal()
     try:
         for role in ("slave", "master"):
             if stop:
                 break
             procs[role] = subprocess.Popen(base + [role] + common, stdout=subprocess.PIPE,
                                            stderr=subprocess.PIPE, text=True, env=env,
-                                           start_new_session=True)
+                                           start_new_session=True, preexec_fn=pdeath)
         for role, p in procs.items():
             while True:
                 limit = stop[0][1] + SHUTDOWN_GRACE_S if stop else deadline

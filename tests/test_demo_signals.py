@@ -77,3 +77,27 @@ def test_signal_to_demo_parent_stops_both_stations_cleanly(sig: signal.Signals, 
         assert n > 100
         t = read_topic_arrays(path, f"/{role}/state")["t"]
         assert 0.5 <= t[-1] < 60.0, "stopped early, by the signal"
+
+
+def test_sigkilled_demo_parent_takes_no_station_with_it_uncleanly(tmp_path: Path) -> None:
+    """The parent cannot react to SIGKILL; its stations get SIGTERM from the kernel
+    (parent-death signal) and still end through their clean shutdown."""
+    out = tmp_path / "demo"
+    parent = subprocess.Popen([sys.executable, "-m", "teleop", "demo", "--duration", "60", "--no-plot",
+                               "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                              text=True, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    try:
+        _wait_for(out / "slave.mcap", "/slave/state", 0.5, parent)
+        kids = _children(parent.pid)
+        assert len(kids) == 2, kids
+        parent.kill()
+        parent.communicate(timeout=30)
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+    deadline = time.monotonic() + 30
+    while [k for k in kids if _alive(k)] and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not [k for k in kids if _alive(k)], "a station outlived its killed demo"
+    for role in ("master", "slave"):
+        assert is_complete(out / f"{role}.mcap"), f"{role}.mcap has no footer"
