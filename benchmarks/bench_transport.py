@@ -26,8 +26,10 @@ With ``--tls`` (issue 10) it prints instead, in one run:
 6. resident memory (VmRSS) of both station processes over a real-time run of
    ``--minutes`` (default 10) of the default scenario over the authenticated profile,
    sampled every 5 s: growth from the end of the first minute (warm-up: imports, JIT
-   caches, the first log chunks) to the end, and the fitted slope (target: growth
-   below 2 MiB over 10 minutes).
+   caches, the first log chunks) to the end, the fitted slope, and the growth over the
+   second half of the run (target: growth below 2 MiB over 10 minutes). On a loaded
+   machine RSS rises in steps after long stalls (a burst of packets raises the
+   allocators' high-water mark) and stays flat between them.
 
 Usage: ``.venv/bin/python benchmarks/bench_transport.py [--seconds 10] [--tls [--minutes 10]]``
 """
@@ -185,7 +187,7 @@ def bench_tls(args: argparse.Namespace, tmp: Path) -> None:
         print(f"RSS {role:6s}: start {rss[0]:.1f} MiB, after warm-up {rss[warm][0]:.1f} MiB, end {rss[-1]:.1f} "
               f"MiB, max {rss.max():.1f} MiB; growth after warm-up {rss[-1] - rss[warm][0]:+.2f} MiB over "
               f"{(t[-1] - t[warm][0]) / 60:.1f} min (slope {slope:+.3f} MiB/min -> "
-              f"{slope * 10:+.2f} MiB per 10 min)")
+              f"{slope * 10:+.2f} MiB per 10 min); second half {rss[-1] - rss[t >= t[-1] / 2][0]:+.2f} MiB")
     (tmp / "memory.json").write_text(json.dumps({r: m.tolist() for r, m in mem.items()}))
 
 
