@@ -19,6 +19,7 @@ certificate, and the router's access control (:func:`router_acl`, written out in
 from __future__ import annotations
 
 import ipaddress
+import logging
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +27,8 @@ from teleop.common.errors import ConfigError
 
 __all__ = ["COMMON_NAMES", "insecure_endpoints", "router_acl", "station_acl", "tls_files",
            "tls_link"]
+
+log = logging.getLogger(__name__)
 
 #: certificate common name of each role (``teleop certs`` writes them)
 COMMON_NAMES = {"master": "teleop-master", "slave": "teleop-slave", "router": "teleop-router"}
@@ -115,6 +118,9 @@ def tls_files(tls: Any, role: str, base_dir: str | Path) -> tuple[Path, Path, Pa
     for name, path in (("ca", ca), (f"{role}_cert", cert), (f"{role}_key", key)):
         if not path.is_file():
             raise ConfigError(f"transport.tls.{name}", f"file not found: {path}")
+    if key.stat().st_mode & 0o077:
+        log.warning("the private key %s is readable by others (mode %o): chmod 600 it", key,
+                    key.stat().st_mode & 0o777)
     return ca, cert, key
 
 

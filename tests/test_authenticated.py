@@ -55,7 +55,7 @@ def _tls_overrides(ca: str, port: int = 7400, host: str = "127.0.0.1") -> list[s
             f'transport.slave_connect=["tls/{host}:{port}"]']
 
 
-def test_tls_keys_validated_naming_the_key(tmp_path: Path, capsys) -> None:
+def test_tls_keys_validated_naming_the_key(tmp_path: Path, capsys, caplog) -> None:
     make_certs(tmp_path / "c")
     with pytest.raises(ConfigError) as exc:  # plaintext endpoint with TLS on
         load_scenario(None, [f'transport.tls={{ca="{tmp_path}/c/ca.pem"}}'])
@@ -66,6 +66,10 @@ def test_tls_keys_validated_naming_the_key(tmp_path: Path, capsys) -> None:
     with pytest.raises(ConfigError) as exc:
         load_scenario(None, ["transport.tls={ca=3}"])
     assert exc.value.key == "transport.tls.ca"
+    (tmp_path / "c" / "slave.key").chmod(0o644)
+    sc = load_scenario(None, _tls_overrides(f"{tmp_path}/c/ca.pem"))
+    zenoh_config(sc.transport, "slave", sc.base_dir)
+    assert "readable by others" in caplog.text
     (tmp_path / "c" / "master.key").unlink()
     sc = load_scenario(None, _tls_overrides(f"{tmp_path}/c/ca.pem"))
     zenoh_config(sc.transport, "slave", sc.base_dir)  # the slave has its files
