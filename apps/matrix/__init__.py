@@ -4,6 +4,7 @@
 
     teleop matrix MATRIX.toml [--out DIR] [--only LABEL ...] [--transport inproc|zenoh]
                   [--jobs N] [--set KEY=VALUE ...] [--list] [--keep-logs] [--no-progress]
+                  [--executor pool|dask] [--scheduler tcp://HOST:PORT]
 
 Loads the matrix file (format: :mod:`teleop.matrix.spec`), validates every cell's
 scenario before anything runs, then runs the cells in parallel worker processes
@@ -13,6 +14,13 @@ from its seed, over the in-process transport (default, fast) or over Zenoh betwe
 two real station processes (``--transport zenoh``); both give the same numbers
 (:mod:`teleop.matrix.cell`). A cell that raises is reported with its traceback, and
 a worker process that dies is found and reported, while the other cells complete.
+
+``--executor dask`` runs the cells as tasks of a Dask distributed cluster instead of
+the process pool (:mod:`teleop.matrix.dask_executor`): an in-process ``LocalCluster``
+of ``--jobs`` workers, or an existing cluster with ``--scheduler tcp://HOST:PORT``
+(its workers need teleop installed, and ``--out``/``--keep-logs`` paths they can
+write). The rows are the same as the pool's; a cell that kills its worker is
+reported ``crashed``.
 
 Outputs in ``--out`` (default ``matrix-NAME``): ``results.csv``, ``results.json``,
 ``report.md`` and the stability maps (:mod:`teleop.matrix.report`).
@@ -56,6 +64,9 @@ __all__ = ["add_arguments", "execute", "jobs_for", "run", "run_matrix"]
 #: Runs one cell in a worker; must be a picklable (module-level) function.
 CellFn = Callable[[CellJob], dict[str, Any]]
 
+#: The executors of ``--executor``.
+EXECUTORS = ("pool", "dask")
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Options of ``teleop matrix``."""
@@ -73,6 +84,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--keep-logs", action="store_true", help="keep every cell's files in DIR/cells/")
     p.add_argument("--list", action="store_true", help="list the cells and exit")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--executor", choices=EXECUTORS, default="pool",
+                   help="where cells run: a process pool (default) or a Dask cluster")
+    p.add_argument("--scheduler", metavar="tcp://HOST:PORT",
+                   help="with --executor dask: an existing Dask scheduler (default: a LocalCluster)")
     p.add_argument("--cell-timeout", type=float, metavar="S",
                    help="wall-time limit of a zenoh cell [s] (default: 60 + 10 x duration)")
 
@@ -134,8 +149,8 @@ def _run_isolated(ctx: Any, fn: CellFn, job: CellJob) -> dict[str, Any]:
 
 
 def execute(jobs: Sequence[CellJob], *, n_jobs: int, progress: bool = True, desc: str = "matrix",
-            cell_fn: CellFn = run_cell, on_row: Callable[[dict[str, Any]], None] | None = None
-            ) -> list[dict[str, Any]]:
+            cell_fn: CellFn = run_cell, on_row: Callable[[dict[str, Any]], None] | None = None,
+            executor: str = "pool", scheduler: str | None = None) -> list[dict[str, Any]]:
     """Runs cells in parallel worker processes and returns their rows in job order.
 
     A cell that raises gives a ``failed`` row (with its traceback, from the cell
@@ -152,6 +167,8 @@ def execute(jobs: Sequence[CellJob], *, n_jobs: int, progress: bool = True, desc
         cell_fn: the function a worker runs per cell (:func:`run_cell`; a test may
             pass another module-level function).
         on_row: called with each row as it arrives.
+        executor: ``"pool"`` (this) or ``"dask"`` (:mod:`teleop.matrix.dask_executor`).
+        scheduler: with ``"dask"``, an existing scheduler's address (else a LocalCluster).
     """
     from tqdm import tqdm
 
@@ -172,6 +189,16 @@ def execute(jobs: Sequence[CellJob], *, n_jobs: int, progress: bool = True, desc
         if on_row is not None:
             on_row(row)
 
+    if executor == "dask":
+        from teleop.matrix.dask_executor import run_cells
+
+        try:
+            run_cells(jobs, n_jobs=n_jobs, scheduler=scheduler, cell_fn=cell_fn, done=done)
+        finally:
+            bar.close()
+        return [rows[j.index] for j in jobs]
+    if executor != "pool":
+        raise ConfigError("--executor", f"unknown executor {executor!r}; one of {', '.join(EXECUTORS)}")
     pending = list(jobs)
     marks = Path(tempfile.mkdtemp(prefix="teleop-matrix-marks-"))
     try:
@@ -248,7 +275,8 @@ def _jobs(matrix: Matrix, indices: Sequence[int], transport: str, log_root: Path
 
 def run_matrix(matrix: Matrix, out: Path, *, transport: str = "inproc", n_jobs: int | None = None,
                progress: bool = True, keep_logs: bool = False, cell_fn: CellFn = run_cell,
-               cell_timeout: float | None = None) -> dict[str, Any]:
+               cell_timeout: float | None = None, executor: str = "pool",
+               scheduler: str | None = None) -> dict[str, Any]:
     """Runs every cell of a loaded matrix and writes the outputs to ``out``.
 
     Returns:
@@ -268,10 +296,11 @@ def run_matrix(matrix: Matrix, out: Path, *, transport: str = "inproc", n_jobs: 
     out.mkdir(parents=True, exist_ok=True)
     jobs = _jobs(matrix, range(len(matrix.cells)), transport, out / "cells" if keep_logs else None, cell_timeout)
     t0 = time.perf_counter()
-    rows = execute(jobs, n_jobs=n, progress=progress, desc=matrix.name, cell_fn=cell_fn)
+    rows = execute(jobs, n_jobs=n, progress=progress, desc=matrix.name, cell_fn=cell_fn,
+                   executor=executor, scheduler=scheduler)
     wall = time.perf_counter() - t0
     results = check_expectations(matrix, rows)
-    run_info = {"transport": transport, "jobs": n, "wall_s": wall, "cells": len(rows),
+    run_info = {"transport": transport, "executor": executor, "scheduler": scheduler, "jobs": n, "wall_s": wall, "cells": len(rows),
                 "cells_per_min": 60.0 * len(rows) / wall if wall > 0 else 0.0, "versions": versions()}
     write_csv(out / "results.csv", rows, csv_columns(matrix))
     maps = plot_stability_maps(out, matrix, rows)
@@ -325,7 +354,7 @@ def _rerun(matrix: Matrix, out: Path, args: argparse.Namespace, n_jobs: int) -> 
     indices = _select(matrix, args.only)
     jobs = _jobs(matrix, indices, args.transport, out / "cells", args.cell_timeout)
     rows = execute(jobs, n_jobs=min(n_jobs, len(jobs)), progress=not args.no_progress,
-                   desc=f"{matrix.name} (--only)")
+                   desc=f"{matrix.name} (--only)", executor=args.executor, scheduler=args.scheduler)
     old: dict[str, Mapping[str, Any]] = {}
     prev = out / "results.json"
     if prev.is_file():
@@ -360,12 +389,20 @@ def _rerun(matrix: Matrix, out: Path, args: argparse.Namespace, n_jobs: int) -> 
     return 1 if bad else 0
 
 
+def _where(args: argparse.Namespace, n_jobs: int) -> str:
+    if args.executor == "dask":
+        return f"Dask scheduler {args.scheduler}" if args.scheduler else f"Dask LocalCluster of {n_jobs} worker(s)"
+    return f"{n_jobs} worker(s)"
+
+
 def run(args: argparse.Namespace) -> int:
     """``teleop matrix``: see the module docstring for the exit status."""
     try:
         matrix = load_matrix(args.matrix, args.overrides)
         if args.jobs is not None and args.jobs < 1:
             raise ConfigError("--jobs", f"must be at least 1, got {args.jobs}")
+        if args.scheduler is not None and args.executor != "dask":
+            raise ConfigError("--scheduler", "needs --executor dask")
         selected = _select(matrix, args.only) if args.only else None
     except ConfigError as exc:
         print(f"teleop matrix: error: {exc}", file=sys.stderr)
@@ -385,10 +422,14 @@ def run(args: argparse.Namespace) -> int:
         if selected is not None:
             return _rerun(matrix, out, args, n_jobs)
         print(f"teleop matrix: {matrix.name}: {len(matrix.cells)} cells ({len(matrix.excluded)} excluded), "
-              f"{args.transport}, {n_jobs} worker(s) -> {out}/")
+              f"{args.transport}, {_where(args, n_jobs)} -> {out}/")
         payload = run_matrix(matrix, out, transport=args.transport, n_jobs=n_jobs,
                              progress=not args.no_progress, keep_logs=args.keep_logs,
-                             cell_timeout=args.cell_timeout)
+                             cell_timeout=args.cell_timeout, executor=args.executor,
+                             scheduler=args.scheduler)
+    except ConfigError as exc:  # e.g. an unreachable --scheduler
+        print(f"teleop matrix: error: {exc}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("teleop matrix: interrupted", file=sys.stderr)
         return 130
