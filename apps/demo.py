@@ -47,6 +47,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--station", choices=("ideal", "arm"), default=None,
                    help="station kind of both ends: 'arm' runs the MPSMC-driven 7-DoF arms of "
                         "thesis Sec. 4.7 (default scenario: deploy/scenarios/sec4_7_arm.toml)")
+    p.add_argument("--live", metavar="[HOST:]PORT",
+                   help="Foxglove live view: the master's WebSocket server on PORT, the slave's on "
+                        "PORT+1 (default host 127.0.0.1; port 0: free ones)")
 
 
 #: the scenario ``--station arm`` runs when no ``--scenario`` is given (thesis Sec. 4.7)
@@ -70,7 +73,7 @@ def loopback_overrides(port: int, prefix: str) -> list[str]:
 
 
 def run_pair(scenario_path: str | None, overrides: list[str], out: Path, *, timeout_s: float,
-             quiet: bool = True) -> tuple[int, int, str]:
+             quiet: bool = True, live: dict[str, str] | None = None) -> tuple[int, int, str]:
     """Starts slave and master processes and waits for both.
 
     Returns:
@@ -85,7 +88,9 @@ def run_pair(scenario_path: str | None, overrides: list[str], out: Path, *, time
         common += ["--set", o]
     common += ["--out", str(out)] + (["--quiet"] if quiet else [])
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    procs = {role: subprocess.Popen(base + [role] + common, stdout=subprocess.PIPE,
+    live = live or {}
+    procs = {role: subprocess.Popen(base + [role] + common + (["--live", live[role]] if role in live else []),
+                                    stdout=subprocess.PIPE,
                                     stderr=subprocess.PIPE, text=True, env=env)
              for role in ("slave", "master")}
     deadline = time.monotonic() + timeout_s
@@ -143,13 +148,30 @@ def run(args: argparse.Namespace) -> int:
 
         for role in ("master", "slave"):  # every configuration error, before any process
             StationNode(role, scenario, send=lambda b: None, schedule="stamp").close()
+        if scenario.master.operator.source == "live" and not getattr(args, "live", None):
+            from teleop.common.errors import ConfigError
+
+            raise ConfigError("master.operator.source", '"live" needs --live [HOST:]PORT')
     except TeleopError as exc:
         print(f"teleop demo: error: {exc}", file=sys.stderr)
         return 2
     out = Path(args.out)
+    live: dict[str, str] = {}
+    if getattr(args, "live", None):
+        from teleop.common.runtime.live import parse_address
+
+        try:
+            host, port = parse_address(args.live)
+        except TeleopError as exc:
+            print(f"teleop demo: error: {exc}", file=sys.stderr)
+            return 2
+        ports = (free_port(), free_port()) if port == 0 else (port, port + 1)
+        live = {"master": f"{host}:{ports[0]}", "slave": f"{host}:{ports[1]}"}
+        print(f"teleop demo: live view: master ws://{live['master']}, slave ws://{live['slave']}", flush=True)
     print(f"teleop demo: {scenario.scenario.name}, scheme {scenario.scheme_name}, {args.clock}, "
           f"{scenario.scenario.duration:g} s -> {out}/")
-    rc_m, rc_s, text = run_pair(args.scenario, overrides, out, timeout_s=scenario.scenario.duration * 3 + 60)
+    rc_m, rc_s, text = run_pair(args.scenario, overrides, out, timeout_s=scenario.scenario.duration * 3 + 60,
+                                live=live)
     if rc_m != 0 or rc_s != 0:
         print(f"teleop demo: station failed (master {rc_m}, slave {rc_s}):\n{text}", file=sys.stderr)
         return 1

@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from teleop.common.errors import TeleopError
+from teleop.common.errors import ConfigError, TeleopError
 from teleop.common.runtime.mcaplog import McapLog
 from teleop.common.runtime.scenario import load_scenario
 from teleop.common.runtime.versions import log_metadata
@@ -46,6 +46,9 @@ def add_station_arguments(p: argparse.ArgumentParser) -> None:
                    help="override a scenario key, e.g. --set slave.environment.stiffness=600 (repeatable)")
     p.add_argument("--out", "-o", metavar="DIR", default=".", help="directory for ROLE.mcap and ROLE.json (default: .)")
     p.add_argument("--quiet", "-q", action="store_true", help="print nothing but errors")
+    p.add_argument("--live", metavar="[HOST:]PORT",
+                   help="serve the log's topics and a 3-D scene to Foxglove over WebSocket "
+                        "(default host: 127.0.0.1; port 0: a free one)")
 
 
 def fingerprint(scenario: Scenario) -> str:
@@ -63,8 +66,12 @@ def _on_sigterm(signum: int, frame: Any) -> None:
     raise _Terminated(128 + signum)
 
 
-def run_station(role: str, scenario: Scenario, out_dir: str | Path) -> dict[str, Any]:
+def run_station(role: str, scenario: Scenario, out_dir: str | Path,
+                live: tuple[str, int] | None = None) -> dict[str, Any]:
     """Runs one station process to the end of the scenario.
+
+    ``live``: (host, port) of a Foxglove WebSocket server publishing the log's topics
+    (:mod:`teleop.common.runtime.live`); its address is printed on stdout.
 
     Returns:
         The station's report (also written to ``out_dir/ROLE.json``): loop timing,
@@ -82,11 +89,17 @@ def run_station(role: str, scenario: Scenario, out_dir: str | Path) -> dict[str,
                    flush_interval_s=None if lockstep else scenario.log.flush_interval,
                    metadata=log_metadata(scenario))
     node: StationNode | None = None
+    sink: Any = None
     try:
         transport_box: list[Any] = []
         node = StationNode(role, scenario, send=lambda b: transport_box[0].send(b),
                            schedule="stamp" if lockstep else "arrival", log=mlog,
                            wall_clock=not lockstep)
+        if live is not None:
+            from teleop.common.runtime.live import open_live
+
+            sink = open_live(role, live, scenario, node)
+            print(f"teleop {role}: live view on {sink.url}", flush=True)
         with ZenohTransport(scenario.transport, role, keys(scenario.transport.key_prefix),
                             lockstep=lockstep, base_dir=scenario.base_dir) as transport:
             transport_box.append(transport)
@@ -108,9 +121,16 @@ def run_station(role: str, scenario: Scenario, out_dir: str | Path) -> dict[str,
                 transport.bye()
         report = {"role": role, "clock": scenario.scenario.clock, "loop": stats.as_dict(),
                   "channel": node.counters(), "time_base": time_base.as_dict(), "node": repr(node)}
+        if sink is not None:
+            sink.close()
+            report["live"] = {"url": sink.url, "published": sink.published, "dropped": sink.dropped,
+                              "commands": sink.command.received if sink.command else 0,
+                              "rejected_commands": sink.command.rejected if sink.command else 0}
         (out / f"{role}.json").write_text(json.dumps(report, indent=2))
         return report
     finally:
+        if sink is not None:
+            sink.close()
         if node is not None:
             node.close()  # the station (viewer, renderer) and the log
         mlog.close()  # idempotent; also when the node could not be built
@@ -127,11 +147,18 @@ def run_station_cli(role: str, args: argparse.Namespace) -> int:
         from teleop.common.runtime.node import StationNode
 
         StationNode(role, scenario, send=lambda b: None, schedule="stamp").close()
+        live = None
+        if args.live is not None:
+            from teleop.common.runtime.live import parse_address
+
+            live = parse_address(args.live)
+        if role == "master" and scenario.master.operator.source == "live" and live is None:
+            raise ConfigError("master.operator.source", '"live" needs --live [HOST:]PORT')
     except TeleopError as exc:
         print(f"teleop {role}: error: {exc}", file=sys.stderr)
         return 2
     try:
-        report = run_station(role, scenario, args.out)
+        report = run_station(role, scenario, args.out, live=live)
     except KeyboardInterrupt:
         print(f"teleop {role}: interrupted", file=sys.stderr)
         return 130

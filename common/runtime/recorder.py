@@ -41,7 +41,8 @@ STATE_TOPICS: dict[str, dict[str, str]] = {
 
 
 class Recorder:
-    """Fan-out of logged records to an MCAP log and/or in-memory columns.
+    """Fan-out of logged records to an MCAP log and/or in-memory columns, and to any
+    sinks added (:meth:`add_sink`: the live view, :mod:`teleop.common.runtime.live`).
 
     Args:
         log: the MCAP log, or None.
@@ -56,6 +57,8 @@ class Recorder:
         #: instant (Unix ns) in real time, 0 in simulated time
         self.log_origin_ns = 0
         self._rows: dict[str, list[Mapping[str, Any]]] = {t: [] for t in topics}
+        self.topics = {t: dict(p) for t, p in topics.items()}
+        self._sinks: list[Any] = []
         if log is not None:
             for topic, props in topics.items():
                 log.add_topic(topic, props)
@@ -66,6 +69,14 @@ class Recorder:
             self.log.write(topic, time_ns + self.log_origin_ns, payload)
         if self.memory:
             self._rows[topic].append(payload)
+        for sink in self._sinks:
+            sink.write(topic, time_ns + self.log_origin_ns, payload)
+
+    def add_sink(self, sink: Any) -> None:
+        """Also hands every record to ``sink.write(topic, log_time_ns, payload)`` (after
+        the log; the sink must not block), declaring the topics with ``sink.add_topics``."""
+        sink.add_topics(self.topics)
+        self._sinks.append(sink)
 
     def columns(self, topic: str) -> dict[str, np.ndarray]:
         """In-memory records of ``topic`` as columns (vectors stacked to (N, dof))."""

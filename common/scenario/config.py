@@ -169,6 +169,8 @@ class OperatorConfig:
     release_time: float = _f(1.5, lo=0.0, lo_open=True, doc="[s]")
     start_delay: float = _f(0.5, lo=0.0, doc="rest before moving [s]")
     waypoints: tuple[tuple[float, ...], ...] = ()
+    #: ``"live"``: the reference comes from a Foxglove client (needs ``--live``), else the script
+    source: Literal["script", "live"] = "script"
 
 
 @dataclass(frozen=True)
@@ -372,7 +374,8 @@ def _build(cls: type, table: Any, key: str) -> Any:
     if not isinstance(table, Mapping):
         raise ConfigError(key, f"must be a table, got {type(table).__name__} {table!r}")
     hints = typing.get_type_hints(cls)
-    fields = {f.name: f for f in dataclasses.fields(cls) if f.init and f.name not in ("source", "base_dir")}
+    # the scenario's own "source" and "base_dir" (compare=False) are not TOML keys
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init and f.compare}
     for name in table:
         if name not in fields:
             where = key or "top level"
