@@ -111,7 +111,7 @@ def test_demo_live_view_serves_the_logged_topics(tmp_path) -> None:
         assert json.loads(adv["schema"]) == _schema(tmp_path / f"{role}.mcap", topic)
         logged = {m.data["seq"]: (m.log_time_ns, m.data) for m in read_messages(tmp_path / f"{role}.mcap", [topic])}
         live = got["messages"][topic]
-        assert len(live) > 100, f"{role}: {len(live)} live messages"
+        assert len(live) > 50, f"{role}: {len(live)} live messages"
         for log_time, data in live:
             rec = json.loads(data)
             assert logged[rec["seq"]] == (log_time, rec), f"{role} seq {rec['seq']}"
@@ -120,6 +120,8 @@ def test_demo_live_view_serves_the_logged_topics(tmp_path) -> None:
     assert master["messages"]["/scene"], "no scene update"
     report = json.loads((tmp_path / "master.json").read_text())
     assert report["live"]["published"] > 100 and report["live"]["dropped"] >= 0
+    t = [json.loads(d)["t"] for _, d in master["messages"]["/master/state"]]
+    assert min(np.diff(t)) >= 1.0 / 100 - 1e-9  # at most LIVE_RATE records per second and topic
 
 
 async def _drive(port: int, speed: float, drive_s: float) -> dict:

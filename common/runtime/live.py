@@ -10,10 +10,13 @@ stations: a sphere at ``x``) and the wall as a slab; for arm stations the frames
 arm's bodies on ``/tf`` (``foxglove.FrameTransforms``) and the contact slab.
 
 It never blocks the control loop: the recorder hands each record to
-:meth:`LiveSink.write` on the logging path, which encodes it (orjson, a few us) only
-while a client subscribes to its topic and puts it in a bounded queue; a thread of its
-own logs it to the server. A full queue drops the record and counts it
-(:attr:`LiveSink.dropped`); the server drops the oldest message of a slow client too.
+:meth:`LiveSink.write` on the logging path, which keeps at most ``rate`` records per
+second and topic (:data:`LIVE_RATE`; watchdog events all), encodes them (orjson, a
+few us) only while a client subscribes to the topic and puts them in a bounded queue;
+a thread of its own wakes every :data:`BATCH_PERIOD_S` and logs what is queued to
+the server (few wake-ups: the thread shares the interpreter lock with the loop). A
+full queue drops the record and counts it (:attr:`LiveSink.dropped`); the server
+drops the oldest message of a slow client too.
 
 Live input (``[master.operator] source = "live"``): the server then has the
 client-publish capability, and a client may advertise :data:`COMMAND_TOPIC` (JSON)
@@ -47,6 +50,10 @@ log = logging.getLogger("teleop.live")
 COMMAND_TOPIC = "/master/operator_command"
 #: scene updates per second
 SCENE_RATE = 20.0
+#: records per second and topic at most (a view needs no more; the log keeps them all)
+LIVE_RATE = 100.0
+#: the server thread wakes this often and publishes what is queued [s]
+BATCH_PERIOD_S = 0.01
 #: a velocity command older than this is taken as zero [s]
 COMMAND_TIMEOUT_S = 0.5
 
@@ -164,12 +171,13 @@ class LiveSink:
         slab_origin: world position of the task frame's origin (arm stations).
         command: with live input, where client commands go.
         queue_size: records waiting for the server thread before drops.
+        rate: records per second and topic at most (0: all).
     """
 
     def __init__(self, role: str, address: tuple[str, int], *, wall: tuple[int, float] | None = None,
                  frames: Callable[[], tuple[Sequence[str], Any, Any]] | None = None,
                  slab_origin: Sequence[float] | None = None, command: LiveCommand | None = None,
-                 queue_size: int = 4096) -> None:
+                 queue_size: int = 4096, rate: float = LIVE_RATE) -> None:
         import foxglove
         from foxglove.websocket import Capability
 
@@ -181,6 +189,8 @@ class LiveSink:
         self.dropped = 0
         self.published = 0
         self._closed = False
+        self._period_ns = int(1e9 / rate) if rate > 0 else 0
+        self._next_ns: dict[str, int] = {}
         self._context = foxglove.Context()
         self._channels: dict[str, Any] = {}
         self._state_topic = f"/{role}/state"
@@ -227,7 +237,9 @@ class LiveSink:
     def write(self, topic: str, log_time_ns: int, payload: Mapping[str, Any]) -> None:
         """Hands one record over (control thread): never blocks, drops when full."""
         ch = self._channels.get(topic)
-        if ch is not None and ch.has_sinks():
+        if ch is not None and log_time_ns >= self._next_ns.get(topic, 0) and ch.has_sinks():
+            if topic != "/watchdog":
+                self._next_ns[topic] = log_time_ns + self._period_ns
             self._put((topic, log_time_ns, orjson.dumps(payload, option=orjson.OPT_SERIALIZE_NUMPY)))
         if topic == self._state_topic and log_time_ns >= self._next_scene_ns:
             self._next_scene_ns = log_time_ns + self._scene_period_ns
@@ -245,18 +257,26 @@ class LiveSink:
     # -- the server thread -----------------------------------------------------------
     def _run(self) -> None:
         while True:
-            item = self._queue.get()
-            if item is None:
-                return
-            topic, t_ns, data = item
-            try:
-                if topic == "/scene":
-                    self._publish_scene(t_ns, *data)
-                else:
-                    self._channels[topic].log(data, log_time=t_ns)
-                self.published += 1
-            except Exception:  # noqa: BLE001 - the live view must not take the station down
-                log.exception("live: publishing %s", topic)
+            time.sleep(BATCH_PERIOD_S)
+            while True:
+                try:
+                    item = self._queue.get_nowait()
+                except queue.Empty:
+                    break
+                if item is None:
+                    return
+                self._publish(item)
+
+    def _publish(self, item: tuple[str, int, Any]) -> None:
+        topic, t_ns, data = item
+        try:
+            if topic == "/scene":
+                self._publish_scene(t_ns, *data)
+            else:
+                self._channels[topic].log(data, log_time=t_ns)
+            self.published += 1
+        except Exception:  # noqa: BLE001 - the live view must not take the station down
+            log.exception("live: publishing %s", topic)
 
     def _publish_scene(self, t_ns: int, x: list[float] | None, snap: Any) -> None:
         from foxglove.messages import (
