@@ -173,7 +173,8 @@ def test_live_input_drives_the_master_and_holds_when_the_client_goes(tmp_path) -
     moving = (t > 0.7) & (t < t_end - 0.1)
     slope = np.polyfit(t[moving], x_ref[moving], 1)[0]
     assert 0.06 < slope <= 0.08 + 1e-9, slope  # commanded 0.2 m/s, bounded by limits.velocity
-    held = t > t_end + 0.6  # gone (or silent past the command timeout): holds still
+    # gone: holds still (before the 0.5 s command timeout: the disconnect itself clears it)
+    held = t > t_end + 0.35
     assert x_ref[held].max() - x_ref[held].min() < 1e-9
     assert x_ref[held][0] > 0.04
     assert abs(x_m[-1] - x_ref[-1]) < 0.01  # the master followed the command
@@ -231,3 +232,13 @@ def test_layout_plots_fields_that_the_stations_publish() -> None:
         assert field in known, path
     assert panels["3D!scene"]["topics"]["/scene"]["visible"]
     assert panels["Teleop!input"]["topic"] == COMMAND_TOPIC
+
+
+def test_live_operator_needs_live(tmp_path, capsys) -> None:
+    from teleop.cli import main
+
+    rc = main(["master", "--out", str(tmp_path), "--set", 'master.operator.source="live"'])
+    assert rc == 2 and "master.operator.source" in capsys.readouterr().err
+    rc = main(["master", "--out", str(tmp_path), "--set", 'master.operator.source="joystick"'])
+    assert rc == 2 and "master.operator.source" in capsys.readouterr().err
+    assert not (tmp_path / "master.mcap").exists()
