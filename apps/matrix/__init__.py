@@ -300,7 +300,8 @@ def run_matrix(matrix: Matrix, out: Path, *, transport: str = "inproc", n_jobs: 
                    executor=executor, scheduler=scheduler)
     wall = time.perf_counter() - t0
     results = check_expectations(matrix, rows)
-    run_info = {"transport": transport, "executor": executor, "scheduler": scheduler, "jobs": n, "wall_s": wall, "cells": len(rows),
+    run_info = {"transport": transport, "executor": executor, "scheduler": scheduler, "jobs": n,
+                "wall_s": wall, "cells": len(rows),
                 "cells_per_min": 60.0 * len(rows) / wall if wall > 0 else 0.0, "versions": versions()}
     write_csv(out / "results.csv", rows, csv_columns(matrix))
     maps = plot_stability_maps(out, matrix, rows)
