@@ -22,9 +22,10 @@ Live input (``[master.operator] source = "live"``): the server then has the
 client-publish capability, and a client may advertise :data:`COMMAND_TOPIC` (JSON)
 and publish ``{"velocity": [vx, vy, vz]}`` or ``{"position": [x, y, z]}`` [m/s, m]
 (also a Foxglove Teleop panel's ``geometry_msgs/Twist``, ``{"linear": {"x": ..}}``,
-as a velocity). :class:`LiveCommand` keeps the latest; the master's
-:class:`teleop.master.operator.LiveReference` follows it within the scenario's
-``[limits]`` and holds still when the client goes away or falls silent.
+as a velocity). :class:`LiveCommand` keeps the latest; the master's operator reference
+(:class:`LiveReference`, set on the master station) follows it within the scenario's
+safety envelope (``[limits] workspace`` and ``velocity``, derived when 0) and holds
+still when the client goes away or falls silent.
 """
 
 from __future__ import annotations
@@ -341,13 +342,14 @@ class LiveReference:
     Same interface as the scripted references (:mod:`teleop.master.operator`):
     ``axis(t, k)`` -> (x_r, x_r') of axis k at time t, t non-decreasing. A velocity
     command is integrated; a position command is approached at the velocity limit. The
-    reference stays within ``[limits]`` (|x_r| <= position, |x_r'| <= velocity) and
-    holds still without a command (no client, or none for :data:`COMMAND_TIMEOUT_S`).
+    reference stays within the safety envelope (|x_r| <= workspace per axis, |x_r'| <=
+    velocity) and holds still without a command (no client, or none for
+    :data:`COMMAND_TIMEOUT_S`).
 
     Args:
         command: where the client's commands arrive.
         dof: axes.
-        position_limit: ``limits.position`` [m]; ``velocity_limit``: ``limits.velocity`` [m/s].
+        position_limit: the workspace half-width [m]; ``velocity_limit``: the speed limit [m/s].
     """
 
     def __init__(self, command: LiveCommand, dof: int, position_limit: float, velocity_limit: float) -> None:
@@ -418,8 +420,12 @@ def open_live(role: str, address: tuple[str, int], scenario: Any, node: Any) -> 
     command = None
     if role == "master" and scenario.master.operator.source == "live":
         command = LiveCommand(scenario.scenario.dof)
-        lim = scenario.limits
-        node.station.reference = LiveReference(command, scenario.scenario.dof, lim.position, lim.velocity)
+        safe = getattr(node, "safety", None)  # the scenario's envelope (teleop.common.scenario.safety)
+        if safe is not None:
+            p_max, v_max = safe.workspace, safe.velocity
+        else:  # pragma: no cover - a node without an envelope
+            p_max, v_max = scenario.limits.position, scenario.limits.velocity
+        node.station.reference = LiveReference(command, scenario.scenario.dof, p_max, v_max)
     sink = LiveSink(role, address, wall=wall, frames=frames, slab_origin=origin, command=command)
     node.recorder.add_sink(sink)
     return sink
