@@ -20,6 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "sim": ("teleop.sim", "run a chapter-3 MPSMC simulation scenario"),
     "tune": ("teleop.tune", "Llewellyn tuning and stability certificate (Sec. 4.4-4.5)"),
     "matrix": ("teleop.matrix", "run a delay-injection test matrix"),
+    "intent": ("teleop.intent", "user-intention estimation and assistance (ch. 6): data, train, eval, assist"),
 }
 
 

@@ -1,0 +1,161 @@
+"""The ``teleop intent train`` / ``eval`` pipeline: train every network of Sec. 6.2 on a
+training set (early stopping on the first half of the validation set, as in the thesis),
+and evaluate saved models on a set (Table 6.1, Figs. 6.4, 6.6-6.7).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from ._torch import require_torch
+from .bayes import bayes_log_posterior, fit_beta
+from .data import IntentData, generate
+from .metrics import classification_report
+from .models import LoadedModel, save_model
+from .nets import ClassifierLSTM, ClassifierSRN, PredictorSRN
+from .train import classifier_inputs, fit_normaliser, predictor_io, train_classifier, train_predictor_lm
+
+torch = require_torch()
+
+__all__ = ["TrainOptions", "train_all", "evaluate", "predictor_mse"]
+
+
+@dataclass(frozen=True)
+class TrainOptions:
+    """Sizes of one training run (defaults: minutes on one core)."""
+
+    seed: int = 0  #: weight initialisation and batch order
+    lm_epochs: int = 40  #: Levenberg-Marquardt epochs at most (early stop: 6 without improvement)
+    lm_trajectories: int = 1000  #: training trajectories used by LM (its Jacobian is the cost)
+    truncate: int = 10  #: truncated BPTT window of the predictor [samples]
+    classifier_epochs: int = 150
+    classifier_patience: int = 20
+    lr_srn: float = 0.1
+    lr_lstm: float = 0.5
+    momentum: float = 0.9
+    lstm_hidden: int = 25
+    srn_hidden: int = 25
+    augment: int = 0  #: extra classifier training trajectories, same spec, seed derived from the set's
+    with_prediction: bool = True  #: feed the predictor's output to the classifiers
+
+
+def predictor_mse(model: LoadedModel, data: IntentData) -> float:
+    """Validation MSE (6.2) in normalised units: mean over samples and the 6 outputs."""
+    x, y, m = predictor_io(data, model.normaliser)
+    with torch.no_grad():
+        out, _ = model.net(torch.as_tensor(x, dtype=torch.float64))
+    err = (out.numpy() - y)[m]
+    return float(np.mean(err**2))
+
+
+def train_all(train: IntentData, val: IntentData, out: str | Path, opts: TrainOptions = TrainOptions(),
+              log: Callable[[str], None] = print) -> dict:
+    """Train predictor, position-only predictor, SRN and LSTM classifiers; save them under ``out``."""
+    torch.set_num_threads(1)
+    out = Path(out)
+    half = len(val) // 2
+    early = val.subset(slice(0, half))  # validation half (the other half: test)
+    norm = fit_normaliser(train)
+    lm_set = train.subset(slice(0, min(opts.lm_trajectories, len(train))))
+    common = {"data": {"train_seed": train.seed, "val_seed": val.seed, "spec": asdict(train.spec)},
+              "options": asdict(opts), "goals": [list(g) for g in train.spec.goals]}
+    summary: dict = {}
+    preds = {}
+    for name, use_vel, hidden in (("predictor", True, 6), ("predictor_pos", False, 12)):
+        torch.manual_seed(opts.seed)
+        net = PredictorSRN(hidden=hidden, use_velocity=use_vel)
+        log(f"{name}: Levenberg-Marquardt on {len(lm_set)} trajectories")
+        res = train_predictor_lm(net, predictor_io(lm_set, norm), predictor_io(early, norm),
+                                 max_epochs=opts.lm_epochs, truncate=opts.truncate, log=log)
+        save_model(net, out / name, norm, {**common, "training": res.to_dict()})
+        preds[name] = net
+        summary[name] = {"val_mse": min(res.history["val_mse"]), "epochs": res.epochs, "seconds": round(res.seconds, 1),
+                         "stopped": res.stopped}
+        log(f"{name}: best val MSE {summary[name]['val_mse']:.3e} after {res.epochs} epochs, {res.seconds:.0f} s")
+    ctrain = train
+    if opts.augment:
+        extra = generate(replace(train.spec, n_direct=opts.augment // 2, n_change=opts.augment - opts.augment // 2),
+                         np.random.SeedSequence([*np.atleast_1d(train.seed).tolist(), 99]))
+        ctrain = _concat(train, extra)
+    pred = preds["predictor"] if opts.with_prediction else None
+    xt = classifier_inputs(ctrain, norm, pred)
+    xv = classifier_inputs(early, norm, pred)
+    lt, lv = ctrain.label.astype(np.int64), early.label.astype(np.int64)
+    n_classes = train.spec.n_classes
+    for name, make, lr in (("srn", lambda: ClassifierSRN(12, opts.srn_hidden, n_classes), opts.lr_srn),
+                           ("lstm", lambda: ClassifierLSTM(12, opts.lstm_hidden, n_classes), opts.lr_lstm)):
+        torch.manual_seed(opts.seed)
+        net = make()
+        log(f"{name}: SGD + momentum on {len(ctrain)} trajectories, batches of 100")
+        res = train_classifier(net, (xt, lt), (xv, lv), epochs=opts.classifier_epochs, lr=lr, momentum=opts.momentum,
+                               patience=opts.classifier_patience, seed=opts.seed, log=log)
+        save_model(net, out / name, norm, {**common, "with_prediction": opts.with_prediction,
+                                           "classifier_trajectories": len(ctrain), "training": res.to_dict()})
+        summary[name] = {"val_accuracy": res.history["val_accuracy"][res.best_epoch - 1], "epochs": res.epochs,
+                         "seconds": round(res.seconds, 1), "stopped": res.stopped}
+        log(f"{name}: val accuracy {summary[name]['val_accuracy']:.4f} after {res.epochs} epochs, {res.seconds:.0f} s")
+    beta = fit_beta(train.pos, train.label, train.goals)
+    (out / "bayes.json").write_text(json.dumps({"format": "teleop.intent.bayes/1", "beta": beta, **common}, indent=1))
+    summary["bayes"] = {"beta": beta}
+    (out / "training.json").write_text(json.dumps(summary, indent=1))
+    return summary
+
+
+def _concat(a: IntentData, b: IntentData) -> IntentData:
+    T = max(a.label.shape[1], b.label.shape[1])
+
+    def pad(x: np.ndarray, fill: float) -> np.ndarray:
+        w = [(0, 0), (0, T - x.shape[1])] + [(0, 0)] * (x.ndim - 2)
+        return np.pad(x, w, mode="edge") if fill is None else np.pad(x, w, constant_values=fill)
+
+    return IntentData(
+        np.concatenate([pad(a.pos, None), pad(b.pos, None)]), np.concatenate([pad(a.vel, 0.0), pad(b.vel, 0.0)]),
+        np.concatenate([pad(a.pos_clean, None), pad(b.pos_clean, None)]),
+        np.concatenate([pad(a.vel_clean, 0.0), pad(b.vel_clean, 0.0)]),
+        np.concatenate([pad(a.label, -1), pad(b.label, -1)]), np.concatenate([a.length, b.length]),
+        a.spec, [a.seed, b.seed], a.info + b.info,
+    )
+
+
+def classifier_logp(models: dict[str, LoadedModel], name: str, data: IntentData) -> np.ndarray:
+    """Log-probabilities of a saved classifier over a set, shape (N, T, classes)."""
+    m = models[name]
+    pred = models["predictor"].net if m.meta.get("with_prediction", True) else None
+    x = classifier_inputs(data, m.normaliser, pred)
+    with torch.no_grad():
+        return m.net(torch.as_tensor(x, dtype=torch.float32))[0].numpy().astype(float)
+
+
+def evaluate(models: dict[str, LoadedModel], data: IntentData, beta: float | None = None) -> tuple[dict, dict]:
+    """eval.json's content and the arrays the plots need."""
+    t0 = time.perf_counter()
+    report: dict = {"samples": int(data.mask.sum()), "trajectories": len(data), "data_seed": data.seed}
+    arrays: dict = {}
+    accuracy = {}
+    for name in ("srn", "lstm"):
+        if name in models:
+            lp = classifier_logp(models, name, data)
+            arrays[name] = lp
+            rep = classification_report(lp, data.label)
+            report[name] = rep
+            accuracy[name] = rep["accuracy"]
+    if beta is not None:
+        lp = bayes_log_posterior(data.pos, data.goals, beta)
+        arrays["bayes"] = lp
+        report["bayes"] = {"beta": beta, **classification_report(lp, data.label)}
+        accuracy["bayes"] = report["bayes"]["accuracy"]
+    report["accuracy"] = accuracy
+    report["predictor_mse"] = {n: predictor_mse(models[n], data) for n in ("predictor", "predictor_pos") if n in models}
+    report["precision"] = {n: report[n]["precision"] for n in accuracy}
+    report["recall"] = {n: report[n]["recall"] for n in accuracy}
+    report["roc_auc"] = {n: report[n]["roc_auc"] for n in accuracy}
+    report["targets"] = {"thesis_table_6_1": {"srn": [0.7535, 0.8013], "lstm": [0.9118, 0.9182]},
+                         "thesis_predictor_val_mse": 2.9e-6}
+    report["seconds"] = round(time.perf_counter() - t0, 2)
+    return report, arrays
