@@ -156,3 +156,94 @@ def plot_all(models: dict, data, report: dict, arrays: dict, out: Path) -> list[
     paths = [_prediction(models, data, out), _confusion(report, out), _roc(arrays, data, report, out),
              _loss(models, out), _sample(arrays, data, out)]
     return [p for p in paths if p is not None]
+
+
+# ----------------------------------------------------------------- Sec. 6.4 experiment
+def plot_experiment(first, rows: list[dict], summ: dict, a, beta: float | None, out: Path) -> list[Path]:
+    """Figs. 6.10 (paths), 6.11 (velocity, prediction), 6.12 (probabilities, alpha), 6.13 (energy)."""
+    paths = []
+    r0, r1 = first
+    L0, L1 = r0.log, r1.log
+    # Fig. 6.10: paths with and without assistance.
+    fig = plt.figure(figsize=(6, 5))
+    ax = fig.add_subplot(projection="3d")
+    ax.plot(*L0["x"].T, label="without assistance")
+    ax.plot(*L1["x"].T, label="with assistance")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_zlabel("z [m]")
+    ax.legend(fontsize=8)
+    ax.set_title("Paths of subject 0 (Fig. 6.10)")
+    paths.append(_save(fig, out / "fig6_10_paths.png"))
+    # Fig. 6.11: velocity with assistance (dashed: the admittance part) and the prediction.
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    t = L1["t"]
+    for i, c in enumerate("xyz"):
+        line, = a1.plot(t, L1["xd"][:, i], label=f"$\\dot x_{c}$")
+        a1.plot(t, L1["xd_h"][:, i], "--", color=line.get_color(), lw=0.8)
+        line, = a2.plot(t, L1["x"][:, i], label=c)
+        s = r1.samples
+        a2.plot(t[s] + 0.2, L1["x_pred"][s, i], ".", color=line.get_color(), ms=3)
+    a1.set_ylabel("velocity [m/s]")
+    a1.legend(fontsize=8, ncol=3)
+    a1.set_title("Robot velocity with assistance; dashed: the admittance part (Fig. 6.11a)")
+    a2.set_ylabel("position [m]")
+    a2.set_xlabel("t [s]")
+    a2.set_title("End-effector trajectory and the 200 ms prediction (dots) (Fig. 6.11b)")
+    a2.legend(fontsize=8, ncol=3)
+    paths.append(_save(fig, out / "fig6_11_velocity.png"))
+    # Fig. 6.12: goal probabilities, Bayesian [123] vs network, and alpha.
+    from teleop.common.intent.assist import arbitration
+    from teleop.common.intent.bayes import bayes_log_posterior
+
+    s = r1.samples
+    ts = t[s]
+    p_net = L1["p"][s]
+    fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
+    origin, size = np.array(a.workspace_origin), a.workspace_size
+    if beta is not None:
+        from teleop.common.intent.data import DEFAULT_GOALS
+
+        xs = (L1["x"][s] - origin) / size
+        p_b = np.zeros((len(s), len(DEFAULT_GOALS) + 1))
+        starts = sorted(set([0, *r1.segment_starts, len(s)]))
+        for b, e in zip(starts[:-1], starts[1:]):
+            p_b[b:e] = np.exp(bayes_log_posterior(xs[None, b:e], np.array(DEFAULT_GOALS), beta)[0])
+        for k in range(p_b.shape[1]):
+            axes[0].plot(ts, p_b[:, k], label=f"G{k}")
+        axes[2].plot(ts, [arbitration(p) for p in p_b], label="Bayesian [123]")
+    axes[0].set_ylabel("p (Bayesian)")
+    axes[0].legend(fontsize=8, ncol=4)
+    for k in range(p_net.shape[1]):
+        axes[1].plot(ts, p_net[:, k], label=f"G{k}")
+    lab = L1["label"][s]
+    for k in range(p_net.shape[1]):
+        axes[1].plot(ts, lab == k, ":", color=f"C{k}", lw=0.8)
+    axes[1].set_ylabel(f"p ({a.classifier.upper()})")
+    axes[2].plot(ts, [arbitration(p) if np.all(np.isfinite(p)) else np.nan for p in p_net], label=a.classifier.upper())
+    axes[2].set_ylabel("alpha (6.13)")
+    axes[2].set_xlabel("t [s]")
+    axes[2].legend(fontsize=8)
+    axes[0].set_title("Goal probabilities and arbitration, subject 0 with assistance (Fig. 6.12)")
+    paths.append(_save(fig, out / "fig6_12_probabilities.png"))
+    # Fig. 6.13: energy per unit length and the reduction box plot.
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(9, 4), gridspec_kw={"width_ratios": [3, 1]})
+    idx = np.arange(len(rows))
+    a1.bar(idx - 0.2, [r["without"]["energy_per_length"] for r in rows], 0.4, label="without assistance")
+    a1.bar(idx + 0.2, [r["with"]["energy_per_length"] for r in rows], 0.4, label="with assistance")
+    a1.set_xlabel("subject")
+    a1.set_ylabel("energy per path length [J/m]")
+    a1.legend(fontsize=8)
+    a2.boxplot(summ["reduction_percent"], whis=(0, 100))
+    a2.set_ylabel("energy reduction [%]")
+    a2.set_title(f"ci95 [{summ['ci95'][0]:.1f}, {summ['ci95'][1]:.1f}] %\np = {summ['wilcoxon_p']:.1e}", fontsize=9)
+    fig.suptitle("Expended energy with and without assistance (Fig. 6.13)")
+    paths.append(_save(fig, out / "fig6_13_energy.png"))
+    return paths
+
+
+def _save(fig, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -35,7 +35,7 @@ class TrainOptions:
     lm_trajectories: int = 1000  #: training trajectories used by LM (its Jacobian is the cost)
     truncate: int = 10  #: truncated BPTT window of the predictor [samples]
     classifier_epochs: int = 150
-    classifier_patience: int = 20
+    classifier_patience: int = 40
     lr_srn: float = 0.1
     lr_lstm: float = 0.5
     momentum: float = 0.9

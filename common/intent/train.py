@@ -197,6 +197,7 @@ def train_classifier(
     batch: int = 100,
     patience: int = 30,
     clip: float = 1.0,
+    cosine: bool = True,
     seed: int = 0,
     log: Callable[[str], None] | None = None,
 ) -> TrainResult:
@@ -204,11 +205,13 @@ def train_classifier(
 
     ``train``/``val`` are (inputs from :func:`classifier_inputs`, labels). Keeps the
     weights of the best validation loss; stops after ``patience`` epochs without one.
+    ``cosine``: the learning rate follows a cosine from ``lr`` to ``lr / 100`` over ``epochs``.
     """
     net = net.float()
     xt, lt = torch.as_tensor(train[0], dtype=torch.float32), torch.as_tensor(train[1], dtype=torch.long)
     xv, lv = torch.as_tensor(val[0], dtype=torch.float32), torch.as_tensor(val[1], dtype=torch.long)
     opt = torch.optim.SGD(net.parameters(), lr=lr, momentum=momentum)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, epochs, eta_min=lr / 100) if cosine else None
     g = torch.Generator().manual_seed(seed)
     nll = torch.nn.functional.nll_loss
     res = TrainResult(history={"train_loss": [], "val_loss": [], "val_accuracy": []})
@@ -231,6 +234,8 @@ def train_classifier(
             opt.step()
             n = int((lt[idx] >= 0).sum())
             total, count = total + float(loss.detach()) * n, count + n
+        if sched is not None:
+            sched.step()
         net.eval()
         with torch.no_grad():
             logp, _ = net(xv)
