@@ -132,7 +132,7 @@ def _eval(args: argparse.Namespace) -> int:
 
 
 def _assist(args: argparse.Namespace) -> int:
-    from teleop.common.intent.experiment import run_experiment
+    from teleop.common.stations.hands_on_experiment import run_experiment
 
     from .intent_plots import plot_experiment
 

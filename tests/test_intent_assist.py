@@ -9,9 +9,11 @@ import pytest
 
 from teleop.common.errors import ConfigError
 from teleop.common.intent.assist import Admittance, Assistance, arbitration, smoothed_max
-from teleop.common.intent.experiment import assistance_summary, load_assist_scenario
+from teleop.common.stations.hands_on_experiment import assistance_summary, load_assist_scenario
 from teleop.common.intent.models_stub import FixedEstimate
-from teleop.common.intent.station import AssistedLoop, HandsOnArm, InferenceWorker, WorkspaceMap
+from teleop.common.intent.assist import WorkspaceMap
+from teleop.common.intent.worker import InferenceWorker
+from teleop.common.stations.hands_on import AssistedLoop, HandsOnArm
 
 
 def test_arbitration_is_one_minus_normalised_entropy() -> None:

@@ -7,7 +7,8 @@
 - :mod:`.bayes`: the Bayesian goal inference of the thesis's ref. [123] (baseline);
 - :mod:`.assist`: admittance (6.7) and the assistance (6.9)-(6.12) with the entropy
   arbitration (6.13);
-- :mod:`.station`: the hands-on shared-control station of Sec. 6.3-6.4.
+- :mod:`.worker`: the networks on their own thread; the hands-on station of Sec. 6.3-6.4
+  that uses all this is :mod:`teleop.common.stations.hands_on` (and `hands_on_experiment`).
 
 Only :mod:`.nets`, :mod:`.train` and :mod:`.models` need torch (the ``intent`` extra);
 importing this package does not.

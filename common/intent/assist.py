@@ -14,7 +14,7 @@ import numpy as np
 
 from ..errors import ConfigError
 
-__all__ = ["Admittance", "Assistance", "arbitration", "smoothed_max"]
+__all__ = ["Admittance", "Assistance", "WorkspaceMap", "arbitration", "smoothed_max"]
 
 
 class Admittance:
@@ -117,3 +117,17 @@ class Assistance:
         alpha = arbitration(p)
         vstar = smoothed_max(self.vmax, dist, self.slope) if goal > 0 else self.vmax
         return AssistanceState(alpha * vstar * n, alpha, self.vmax, "goal" if goal else "prediction", goal)
+
+
+@dataclass(frozen=True)
+class WorkspaceMap:
+    """Robot workspace cube <-> the networks' unit cube: p_net = (p - origin) / size."""
+
+    origin: np.ndarray
+    size: float
+
+    def to_net(self, p: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return (np.asarray(p) - self.origin) / self.size, np.asarray(v) / self.size
+
+    def to_robot(self, p_net: np.ndarray) -> np.ndarray:
+        return self.origin + self.size * np.asarray(p_net)

@@ -59,8 +59,9 @@ def train_all(train: IntentData, val: IntentData, out: str | Path, opts: TrainOp
     """Train predictor, position-only predictor, SRN and LSTM classifiers; save them under ``out``."""
     torch.set_num_threads(1)
     out = Path(out)
-    half = len(val) // 2
-    early = val.subset(slice(0, half))  # validation half (the other half: test)
+    # Half the second set for validation (early stopping), the other half for test; the
+    # sets list direct reaches first, so take every other trajectory to keep both kinds.
+    early = val.subset(slice(0, None, 2))
     norm = fit_normaliser(train)
     lm_set = train.subset(slice(0, min(opts.lm_trajectories, len(train))))
     common = {"data": {"train_seed": train.seed, "val_seed": val.seed, "spec": asdict(train.spec)},

@@ -18,11 +18,11 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import ConfigError
-from .assist import Admittance, Assistance
-from .bayes import bayes_log_posterior
-from .data import DEFAULT_GOALS
-from .station import AssistedLoop, HandsOnArm, InferenceWorker, Segment, SimulatedHuman, WorkspaceMap
+from teleop.common.errors import ConfigError
+from teleop.common.intent.assist import Admittance, Assistance, WorkspaceMap
+from teleop.common.intent.data import DEFAULT_GOALS
+from teleop.common.intent.worker import InferenceWorker
+from teleop.common.stations.hands_on import AssistedLoop, HandsOnArm, Segment, SimulatedHuman
 
 __all__ = ["AssistConfig", "ExperimentConfig", "load_assist_scenario", "make_subjects", "run_subject", "run_experiment",
            "assistance_summary"]
@@ -201,7 +201,7 @@ class RunResult:
 def run_subject(a: AssistConfig, e: ExperimentConfig, subject: Subject, assisted: bool, models: dict,
                 max_time: float = 200.0, keep_log: bool = False) -> RunResult:
     """One subject's pass through the sequence, with or without the assistance."""
-    from .models import IntentEstimator
+    from teleop.common.intent.models import IntentEstimator
 
     wmap = WorkspaceMap(np.array(a.workspace_origin), a.workspace_size)
     human_box: list[SimulatedHuman] = []
@@ -266,7 +266,7 @@ def run_experiment(scenario: str | Path | None, overrides: list[str], out: str |
         if subjects_n < 1:
             raise ConfigError("--subjects", "must be >= 1")
         e = replace(e, subjects=subjects_n)
-    from .models import load_models
+    from teleop.common.intent.models import load_models
 
     mdir = models if models is not None else (a.models or None)
     nets = load_models(mdir)
@@ -296,7 +296,7 @@ def run_experiment(scenario: str | Path | None, overrides: list[str], out: str |
     summ["per_subject"] = rows
     summ["energy_per_length_unit"] = "J/m (positive work of the human force over the TCP path length)"
     bayes_file = Path(mdir) / "bayes.json" if mdir else None
-    from .models import SHIPPED
+    from teleop.common.intent.models import SHIPPED
 
     bayes_file = bayes_file if bayes_file and bayes_file.is_file() else SHIPPED / "bayes.json"
     beta = json.loads(bayes_file.read_text())["beta"] if bayes_file.is_file() else None

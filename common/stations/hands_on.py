@@ -1,4 +1,4 @@
-"""The hands-on shared-control station of Sec. 6.3 (Fig. 6.9), simulated.
+"""The hands-on shared-control station of Sec. 6.3 (Fig. 6.9), simulated (chapter 6).
 
 - :class:`HandsOnArm`: a Franka Panda (example-robot-data) in MuJoCo, position
   controlled: its joint servo (computed torque on its own model, 1 ms physics steps)
@@ -9,50 +9,33 @@
   handle is taken as massless).
 - :class:`SimulatedHuman`: a force source with a grip impedance K_g, D_g around a
   minimum-jerk intent (6.1) through a goal sequence (with an on-the-fly goal change).
-- :class:`InferenceWorker`: the networks at 5 Hz on their own thread; the control loop
-  only submits samples and reads the newest estimate, so it never waits for them (in
-  ``lockstep`` mode an estimate is used exactly ``latency`` ticks after its sample, for
-  reproducible runs faster than real time).
+- the networks run at 5 Hz on their own thread
+  (:class:`teleop.common.intent.worker.InferenceWorker`), never waited for by the loop.
 - :class:`AssistedLoop`: one Ts tick: sensor, admittance (6.7), assistance (6.9)-(6.13),
   inverse kinematics, servo and physics.
 """
 
 from __future__ import annotations
 
-import queue
-import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 import pinocchio as pin
 
-from ..arm_station import PANDA_READY, SITE, ForceAtTcp
-from ..errors import ConfigError
-from ..plants.arm import mjcf_from_pinocchio
-from ..plants.mujoco_plant import MujocoPlant
-from ..robot_model import RobotModel
-from .assist import Admittance, Assistance, AssistanceState
-from .minjerk import Quintic, min_jerk
+from teleop.common.control.robot_model import RobotModel
+from teleop.common.errors import ConfigError
+from teleop.common.intent.assist import Admittance, Assistance, AssistanceState, WorkspaceMap, arbitration
+from teleop.common.intent.minjerk import Quintic, min_jerk
+from teleop.common.intent.worker import InferenceWorker
+from teleop.common.sim.plants.arm import mjcf_from_pinocchio
+from teleop.common.sim.plants.mujoco_plant import MujocoPlant
+from teleop.common.stations.arm import PANDA_READY, SITE, ForceAtTcp
 
-__all__ = ["WorkspaceMap", "HandsOnArm", "SimulatedHuman", "Segment", "InferenceWorker", "AssistedLoop", "TCP"]
+__all__ = ["HandsOnArm", "SimulatedHuman", "Segment", "AssistedLoop", "LoopLog", "TCP"]
 
 TCP = "panda_hand_tcp"
 _SITE = SITE  # the site ForceAtTcp pushes on
-
-
-@dataclass(frozen=True)
-class WorkspaceMap:
-    """Robot workspace cube <-> the networks' unit cube: p_net = (p - origin) / size."""
-
-    origin: np.ndarray
-    size: float
-
-    def to_net(self, p: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return (np.asarray(p) - self.origin) / self.size, np.asarray(v) / self.size
-
-    def to_robot(self, p_net: np.ndarray) -> np.ndarray:
-        return self.origin + self.size * np.asarray(p_net)
 
 
 class HandsOnArm:
@@ -188,86 +171,6 @@ class SimulatedHuman:
 
 
 @dataclass
-class _Job:
-    tick: int
-    pos: np.ndarray
-    vel: np.ndarray
-    reset: bool
-
-
-class InferenceWorker:
-    """The intent networks on their own thread (5 Hz), never waited for by the loop.
-
-    ``estimator`` has ``step(pos, vel) -> Estimate`` and ``reset()`` (networks' units).
-    ``lockstep=True``: :meth:`poll` at tick k returns the estimate of the sample of tick
-    k - latency exactly then (blocking if needed, for runs faster than real time);
-    otherwise it returns the newest finished estimate and never blocks.
-    """
-
-    def __init__(self, estimator, *, lockstep: bool = True, latency: int = 1) -> None:
-        self.estimator, self.lockstep, self.latency = estimator, lockstep, int(latency)
-        self._jobs: queue.Queue[_Job | None] = queue.Queue()
-        self._lock = threading.Condition()
-        self._done: list[tuple[int, object]] = []
-        self._pending: list[int] = []
-        self.latest = None
-        self.errors: list[BaseException] = []
-        self._thread = threading.Thread(target=self._run, name="intent-inference", daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        try:
-            import torch
-
-            torch.set_num_threads(1)
-        except ImportError:  # pragma: no cover
-            pass
-        while True:
-            job = self._jobs.get()
-            if job is None:
-                return
-            try:
-                if job.reset:
-                    self.estimator.reset()
-                est = self.estimator.step(job.pos, job.vel)
-            except BaseException as exc:  # surfaced by poll()
-                self.errors.append(exc)
-                est = None
-            with self._lock:
-                self._done.append((job.tick, est))
-                self._lock.notify_all()
-
-    def submit(self, tick: int, pos: np.ndarray, vel: np.ndarray, reset: bool = False) -> None:
-        self._pending.append(tick)
-        self._jobs.put(_Job(tick, np.array(pos, dtype=float), np.array(vel, dtype=float), reset))
-
-    def poll(self, tick: int):
-        """The estimate in force at ``tick`` (None before the first)."""
-        if self.errors:
-            raise RuntimeError("intent inference failed") from self.errors[0]
-        with self._lock:
-            if self.lockstep:
-                while self._pending and self._pending[0] <= tick - self.latency:
-                    due = self._pending.pop(0)
-                    while not any(t == due for t, _ in self._done):
-                        self._lock.wait(timeout=5.0)
-                        if self.errors:
-                            raise RuntimeError("intent inference failed") from self.errors[0]
-                    self.latest = next(e for t, e in self._done if t == due)
-                    self._done = [(t, e) for t, e in self._done if t > due]
-            elif self._done:
-                self.latest = self._done[-1][1]
-                done_ticks = {t for t, _ in self._done}
-                self._pending = [t for t in self._pending if t not in done_ticks]
-                self._done.clear()
-        return self.latest
-
-    def close(self) -> None:
-        self._jobs.put(None)
-        self._thread.join(timeout=5.0)
-
-
-@dataclass
 class LoopLog:
     """Per-tick records of an :class:`AssistedLoop` run (lists of arrays)."""
 
@@ -327,7 +230,7 @@ class AssistedLoop:
         if self.assist is not None:
             st = self.assist.step(x, xd_h, f, p, x_pred)
         else:
-            st = AssistanceState(np.zeros(3), 0.0 if p is None else _alpha(p), 0.0, "off", -1)
+            st = AssistanceState(np.zeros(3), 0.0 if p is None else arbitration(p), 0.0, "off", -1)
         xdd_a = np.clip((st.velocity - self._xd_a) / arm.Ts, -self.accel_limit, self.accel_limit)
         self._xd_a = st.velocity
         arm.step(xdd_h + xdd_a, xd_h + st.velocity)
@@ -340,9 +243,3 @@ class AssistedLoop:
                         x_pred=np.full(3, np.nan) if x_pred is None else x_pred, label=self.human.label, power=power)
         self.tick += 1
         return st
-
-
-def _alpha(p: np.ndarray) -> float:
-    from .assist import arbitration
-
-    return arbitration(p)
