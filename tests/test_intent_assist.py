@@ -163,3 +163,19 @@ def test_scenario_and_summary() -> None:
         load_assist_scenario(None, ["assist.network_rate=7.0"])
     s = assistance_summary(np.array([10.0, 12, 9, 11, 10, 13, 8]), np.array([9.0, 10, 8.5, 9, 9, 11, 7.5]))
     assert s["ci95"][0] < s["mean_reduction_percent"] < s["ci95"][1] and 0 < s["wilcoxon_p"] < 0.05
+
+
+def test_admittance_station_tracks_f_over_d_and_keeps_orientation() -> None:
+    """A steady 10 N push gives x' -> F / D = 0.2 m/s (6.7) on the simulated Panda."""
+    arm = HandsOnArm(0.004, lambda t, x, v: np.array([0.0, 10.0, 0.0]), seed=0)
+    adm = Admittance(10.0, 50.0, 0.004)
+    R0 = arm.robot.compute(arm.plant.q, arm.plant.v).pose("panda_hand_tcp")[0].copy()
+    for _ in range(int(1.5 / 0.004)):
+        xdd, xd = adm.step(arm.wrist_force())
+        arm.step(xdd, xd)
+    _, v = arm.tcp()
+    np.testing.assert_allclose(v, [0.0, 0.2, 0.0], atol=0.01)
+    R = arm.robot.compute(arm.plant.q, arm.plant.v).pose("panda_hand_tcp")[0]
+    import pinocchio as pin
+
+    assert np.linalg.norm(pin.log3(R @ R0.T)) < np.radians(2.0)  # orientation held within 2 deg
