@@ -48,6 +48,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     t.add_argument("--epochs", type=int, default=150, help="classifier epochs at most")
     t.add_argument("--lstm-hidden", type=int, default=25)
     t.add_argument("--srn-hidden", type=int, default=25)
+    t.add_argument("--only", nargs="+", choices=["predictor", "predictor_pos", "srn", "lstm"], default=None,
+                   help="train only these; the others are loaded from --out (the classifiers need the predictor)")
     e = sub.add_parser("eval", help="evaluate models on a set: eval.json and Figs. 6.4, 6.6-6.7")
     e.add_argument("--models", type=Path, default=None, help="model folder (default: the shipped models)")
     e.add_argument("--data", required=True, type=Path, help="folder with val.npz/json (or a .npz file)")
@@ -100,7 +102,8 @@ def _train(args: argparse.Namespace) -> int:
     tr, va = load_data(_set_path(args.data, "train")), load_data(_set_path(args.data, "val"))
     opts = TrainOptions(seed=args.seed, augment=args.augment, lm_epochs=args.lm_epochs,
                         lm_trajectories=args.lm_trajectories, classifier_epochs=args.epochs,
-                        lstm_hidden=args.lstm_hidden, srn_hidden=args.srn_hidden)
+                        lstm_hidden=args.lstm_hidden, srn_hidden=args.srn_hidden,
+                        **({'networks': tuple(args.only)} if args.only else {}))
     summary = train_all(tr, va, args.out, opts, log=lambda s: print(s, flush=True))
     print(json.dumps(summary, indent=1))
     return 0

@@ -17,7 +17,8 @@ from ._torch import require_torch
 from .bayes import bayes_log_posterior, fit_beta
 from .data import IntentData, generate
 from .metrics import classification_report
-from .models import LoadedModel, save_model
+from ..errors import ConfigError
+from .models import LoadedModel, load_model, save_model
 from .nets import ClassifierLSTM, ClassifierSRN, PredictorSRN
 from .train import classifier_inputs, fit_normaliser, predictor_io, train_classifier, train_predictor_lm
 
@@ -43,6 +44,7 @@ class TrainOptions:
     srn_hidden: int = 25
     augment: int = 0  #: extra classifier training trajectories, same spec, seed derived from the set's
     with_prediction: bool = True  #: feed the predictor's output to the classifiers
+    networks: tuple[str, ...] = ("predictor", "predictor_pos", "srn", "lstm")  #: the others are loaded from ``out``
 
 
 def predictor_mse(model: LoadedModel, data: IntentData) -> float:
@@ -66,9 +68,15 @@ def train_all(train: IntentData, val: IntentData, out: str | Path, opts: TrainOp
     lm_set = train.subset(slice(0, min(opts.lm_trajectories, len(train))))
     common = {"data": {"train_seed": train.seed, "val_seed": val.seed, "spec": asdict(train.spec)},
               "options": asdict(opts), "goals": [list(g) for g in train.spec.goals]}
-    summary: dict = {}
+    old = out / "training.json"
+    summary: dict = json.loads(old.read_text()) if old.is_file() else {}
     preds = {}
     for name, use_vel, hidden in (("predictor", True, 6), ("predictor_pos", False, 12)):
+        if name not in opts.networks:
+            if (out / f"{name}.json").is_file():
+                preds[name] = load_model(out / name).net
+                log(f"{name}: loaded from {out}")
+            continue
         torch.manual_seed(opts.seed)
         net = PredictorSRN(hidden=hidden, use_velocity=use_vel)
         log(f"{name}: Levenberg-Marquardt on {len(lm_set)} trajectories")
@@ -84,6 +92,8 @@ def train_all(train: IntentData, val: IntentData, out: str | Path, opts: TrainOp
         extra = generate(replace(train.spec, n_direct=opts.augment // 2, n_change=opts.augment - opts.augment // 2),
                          np.random.SeedSequence([*np.atleast_1d(train.seed).tolist(), 99]))
         ctrain = _concat(train, extra)
+    if opts.with_prediction and "predictor" not in preds:
+        raise ConfigError("networks", f"the classifiers need the predictor: train it or put it in {out}")
     pred = preds["predictor"] if opts.with_prediction else None
     xt = classifier_inputs(ctrain, norm, pred)
     xv = classifier_inputs(early, norm, pred)
@@ -91,6 +101,8 @@ def train_all(train: IntentData, val: IntentData, out: str | Path, opts: TrainOp
     n_classes = train.spec.n_classes
     for name, make, lr in (("srn", lambda: ClassifierSRN(12, opts.srn_hidden, n_classes), opts.lr_srn),
                            ("lstm", lambda: ClassifierLSTM(12, opts.lstm_hidden, n_classes), opts.lr_lstm)):
+        if name not in opts.networks:
+            continue
         torch.manual_seed(opts.seed)
         net = make()
         log(f"{name}: SGD + momentum on {len(ctrain)} trajectories, batches of 100")
@@ -101,10 +113,11 @@ def train_all(train: IntentData, val: IntentData, out: str | Path, opts: TrainOp
         summary[name] = {"val_accuracy": res.history["val_accuracy"][res.best_epoch - 1], "epochs": res.epochs,
                          "seconds": round(res.seconds, 1), "stopped": res.stopped}
         log(f"{name}: val accuracy {summary[name]['val_accuracy']:.4f} after {res.epochs} epochs, {res.seconds:.0f} s")
-    beta = fit_beta(train.pos, train.label, train.goals)
-    (out / "bayes.json").write_text(json.dumps({"format": "teleop.intent.bayes/1", "beta": beta, **common}, indent=1))
-    summary["bayes"] = {"beta": beta}
-    (out / "training.json").write_text(json.dumps(summary, indent=1))
+    if "predictor" in opts.networks or not (out / "bayes.json").is_file():
+        beta = fit_beta(train.pos, train.label, train.goals)
+        (out / "bayes.json").write_text(json.dumps({"format": "teleop.intent.bayes/1", "beta": beta, **common}, indent=1))
+        summary["bayes"] = {"beta": beta}
+    (out / f"training{'' if set(opts.networks) == set(TrainOptions.networks) else '_' + '_'.join(opts.networks)}.json").write_text(json.dumps(summary, indent=1))
     return summary
 
 
