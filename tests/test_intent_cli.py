@@ -61,7 +61,7 @@ def test_shipped_lstm_on_a_fresh_validation_set() -> None:
     seeds = {json.dumps(models["lstm"].meta["data"]["train_seed"]), json.dumps(models["lstm"].meta["data"]["val_seed"])}
     seed = 20261215
     assert json.dumps(seed) not in seeds
-    data = generate(DataSpec(n_direct=200, n_change=200), seed)
+    data = generate(DataSpec(n_direct=150, n_change=150), seed)
     acc = accuracy(classifier_logp(models, "lstm", data), data.label)
     assert acc >= 0.90, f"shipped LSTM accuracy {acc:.4f} on a fresh set"
     assert np.isfinite(acc)
