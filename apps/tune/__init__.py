@@ -56,8 +56,10 @@ from pathlib import Path
 from typing import Any
 
 from teleop.common.analysis.llewellyn import (
+    FilterSearch,
     ImpedanceParams,
     StabilityCertificate,
+    minimum_filter_constant,
     _check_delay,
     certificate,
 )
@@ -67,7 +69,7 @@ from teleop.common.analysis.llewellyn_tuning import (
     TuningResult,
     tune,
 )
-from teleop.common.errors import AnalysisError
+from teleop.common.errors import AnalysisError, ConfigError
 
 __all__ = ["add_arguments", "run", "load_tuning_toml", "tuning_toml_text"]
 
@@ -92,6 +94,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.epilog = "File format of --check and tuning.toml: see `python -m pydoc teleop.tune`."
     parser.add_argument("--check", metavar="FILE.toml",
                         help="certify the tuning in FILE instead of tuning")
+    parser.add_argument("--small-gain", metavar="SCENARIO.toml",
+                        help="chapter 2: the small-gain condition (2.29)-(2.32) of a scenario's two-stage "
+                             "teleoperator on a rigid fixture (exit 1 if it fails)")
     parser.add_argument("--round-trip-delay", type=float, metavar="S",
                         help="worst-case round-trip delay d1 + d2 [s] (required to tune)")
     parser.add_argument("--kp", type=float, default=1.0, help="position scaling k_p [-] (1)")
@@ -215,6 +220,16 @@ def _describe_tuning(res: TuningResult) -> str:
     )
 
 
+def _describe_search(params: ImpedanceParams, d: float, margin: float) -> tuple[str, dict[str, Any]]:
+    """tau_c of (4.30) and tau_min (the smallest certified tau) side by side."""
+    fs: FilterSearch = minimum_filter_constant(params, d, margin=margin)
+    tmin = "none" if fs.tau_min is None else f"{fs.tau_min:.6g} s ({fs.tau_min / fs.tau_c:.4g} tau_c)"
+    line = (f"filter: tau_c = {fs.tau_c:.6g} s (4.30)   tau_min = {tmin} (certified, "
+            f"d_rt = {d:g} s)   tau = {params.tau:.6g} s\n  {fs.reason}")
+    return line, {"tau_c": fs.tau_c, "tau_min": fs.tau_min,
+                  "tau_max": fs.tau_max if math.isfinite(fs.tau_max) else None, "reason": fs.reason}
+
+
 def _figures(params: ImpedanceParams, d: float, percent: float) -> dict[str, Any]:
     from teleop.tune import plots as tune_plots
 
@@ -255,6 +270,8 @@ def _run_tune(args: argparse.Namespace) -> int:
     cert = res.certificate
     print(_describe_tuning(res))
     print(cert.describe())
+    search_line, search = _describe_search(res.params, problem.round_trip_delay, 1.0)
+    print(search_line)
     if args.out:
         d = problem.round_trip_delay
         figures = _figures(res.params, d, args.sensitivity)
@@ -269,6 +286,7 @@ def _run_tune(args: argparse.Namespace) -> int:
                 "Ks_min", "seed")},
             "tuning": res.to_dict(),
             "certificate": cert.to_dict(),
+            "filter": search,
         }
         files = _write_all(Path(args.out), summary, {"tuning.toml": tuning_toml_text(
             res.params, d, header)}, figures)
@@ -283,8 +301,11 @@ def _run_check(args: argparse.Namespace) -> int:
                                              else args.margin)
     print(f"{args.check}:\n" + _fmt_params(params))
     print(cert.describe())
+    search_line, search = _describe_search(params, d, 1.0 if args.margin is None else args.margin)
+    print(search_line)
     if args.out:
-        summary = {"command": "check", "file": str(args.check), "certificate": cert.to_dict()}
+        summary = {"command": "check", "file": str(args.check), "certificate": cert.to_dict(),
+                   "filter": search}
         files = _write_all(Path(args.out), summary, {}, _figures(params, d, args.sensitivity))
         print(f"wrote {', '.join(files)} to {args.out}")
     return 0 if cert.ok else 1
@@ -302,12 +323,38 @@ def _check_percent(percent: float) -> None:
         raise AnalysisError("sensitivity", f"sensitivity variation must be in (0, 100) %, got {percent}")
 
 
+def _run_small_gain(args: argparse.Namespace) -> int:
+    from teleop.common.analysis.small_gain import TeleoperatorModel, small_gain_margin
+    from teleop.common.runtime.scenario import load_scenario
+
+    model = TeleoperatorModel.from_scenario(load_scenario(args.small_gain))
+    r = small_gain_margin(model)
+    g = model.kp * model.kf
+    print(f"{args.small_gain}: Z_m = {model.Mm:g} s + {model.Dm:g}, Z_h = {model.Mh:g} s + {model.Dh:g} + "
+          f"{model.Kh:g}/s, k_p k_f C = {g * model.Ds:g} + {g * model.Ks:g}/s")
+    print(f"  (2.29) |C| < |Z_h + Z_m| for all w: {'holds' if r.satisfied else 'FAILS'} "
+          f"(min ratio {r.margin:.3f} at {r.omega_worst:.3g} rad/s)")
+    print(f"  (2.31) K < K_h: {r.low_frequency};  (2.32) D < D_m + D_h: {r.damping_rule}")
+    if args.out:
+        summary = {"command": "small-gain", "file": str(args.small_gain), "satisfied": r.satisfied,
+                   "margin": r.margin, "omega_worst": r.omega_worst, "low_frequency": r.low_frequency,
+                   "damping_rule": r.damping_rule}
+        files = _write_all(Path(args.out), summary, {}, {})
+        print(f"wrote {', '.join(files)} to {args.out}")
+    return 0 if r.satisfied else 1
+
+
 def run(args: argparse.Namespace) -> int:
     """Run ``teleop tune``; returns the exit code (0 ok, 1 unsafe, 2 bad input)."""
     try:
+        if getattr(args, "small_gain", None):
+            return _run_small_gain(args)
         if args.check:
             return _run_check(args)
         return _run_tune(args)
+    except ConfigError as exc:
+        print(f"teleop tune: error: {exc}", file=sys.stderr)
+        return 2
     except AnalysisError as exc:
         option = _OPTIONS.get(exc.parameter)
         hint = f" (option {option})" if option else ""
