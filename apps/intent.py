@@ -48,6 +48,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     t.add_argument("--epochs", type=int, default=150, help="classifier epochs at most")
     t.add_argument("--lstm-hidden", type=int, default=25)
     t.add_argument("--srn-hidden", type=int, default=25)
+    t.add_argument("--resume", action="store_true", help="start the classifiers from the weights in --out")
+    t.add_argument("--augment-seed", type=int, default=99, help="salt of the extra trajectories' seed")
+    t.add_argument("--lr-lstm", type=float, default=0.5)
     t.add_argument("--only", nargs="+", choices=["predictor", "predictor_pos", "srn", "lstm"], default=None,
                    help="train only these; the others are loaded from --out (the classifiers need the predictor)")
     e = sub.add_parser("eval", help="evaluate models on a set: eval.json and Figs. 6.4, 6.6-6.7")
@@ -103,6 +106,7 @@ def _train(args: argparse.Namespace) -> int:
     opts = TrainOptions(seed=args.seed, augment=args.augment, lm_epochs=args.lm_epochs,
                         lm_trajectories=args.lm_trajectories, classifier_epochs=args.epochs,
                         lstm_hidden=args.lstm_hidden, srn_hidden=args.srn_hidden,
+                        resume=args.resume, augment_seed=args.augment_seed, lr_lstm=args.lr_lstm,
                         **({'networks': tuple(args.only)} if args.only else {}))
     summary = train_all(tr, va, args.out, opts, log=lambda s: print(s, flush=True))
     print(json.dumps(summary, indent=1))

@@ -47,6 +47,24 @@ def test_data_train_eval_end_to_end(tmp_path, capsys) -> None:
     assert main(["intent", "eval", "--models", str(tmp_path / "none"), "--data", str(d), "--out", str(e)]) == 2
 
 
+def test_assist_end_to_end(tmp_path) -> None:
+    torch.set_num_threads(1)
+    out = tmp_path / "assist"
+    assert main(["intent", "assist", "--subjects", "2", "--set", "experiment.sequence=['G1', 'N1']",
+                 "--set", "experiment.speed=[0.3, 0.35]", "--out", str(out)]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    a = s["assistance"]
+    assert a["subjects"] == 2 and len(a["per_subject"]) == 2 and len(a["ci95"]) == 2
+    assert 0 < a["wilcoxon_p"] <= 1
+    for r in a["per_subject"]:
+        for k in ("with", "without"):
+            assert r[k]["final_error"] < 0.01 and r[k]["path"] > 0.1  # the subject got to the last target
+        assert r["without"]["energy_per_length"] > 0
+    for png in ("fig6_10_paths.png", "fig6_11_velocity.png", "fig6_12_probabilities.png", "fig6_13_energy.png"):
+        assert (out / png).stat().st_size > 1000
+    assert main(["intent", "assist", "--set", "assist.mass=-1", "--out", str(out)]) == 2
+
+
 @pytest.mark.xfail(strict=True, reason="NOT MET: the shipped LSTM (64 hidden, 20000 trajectories, 150 SGD epochs, "
                    "about 28 min on one shared core) reaches 0.88-0.89 on fresh sets, below the 0.90 target")
 def test_shipped_lstm_on_a_fresh_validation_set() -> None:

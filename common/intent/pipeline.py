@@ -45,6 +45,8 @@ class TrainOptions:
     augment: int = 0  #: extra classifier training trajectories, same spec, seed derived from the set's
     with_prediction: bool = True  #: feed the predictor's output to the classifiers
     networks: tuple[str, ...] = ("predictor", "predictor_pos", "srn", "lstm")  #: the others are loaded from ``out``
+    resume: bool = False  #: start the classifiers from the weights in ``out`` (warm restart)
+    augment_seed: int = 99  #: salt of the augmentation seed (a new one gives new extra trajectories)
 
 
 def predictor_mse(model: LoadedModel, data: IntentData) -> float:
@@ -90,7 +92,7 @@ def train_all(train: IntentData, val: IntentData, out: str | Path, opts: TrainOp
     ctrain = train
     if opts.augment:
         extra = generate(replace(train.spec, n_direct=opts.augment // 2, n_change=opts.augment - opts.augment // 2),
-                         np.random.SeedSequence([*np.atleast_1d(train.seed).tolist(), 99]))
+                         np.random.SeedSequence([*np.atleast_1d(train.seed).tolist(), opts.augment_seed]))
         ctrain = _concat(train, extra)
     if opts.with_prediction and "predictor" not in preds:
         raise ConfigError("networks", f"the classifiers need the predictor: train it or put it in {out}")
@@ -105,6 +107,9 @@ def train_all(train: IntentData, val: IntentData, out: str | Path, opts: TrainOp
             continue
         torch.manual_seed(opts.seed)
         net = make()
+        if opts.resume and (out / f"{name}.json").is_file():
+            net.load_state_dict(load_model(out / name).net.state_dict())
+            log(f"{name}: resuming from {out / name}.npz")
         log(f"{name}: SGD + momentum on {len(ctrain)} trajectories, batches of 100")
         res = train_classifier(net, (xt, lt), (xv, lv), epochs=opts.classifier_epochs, lr=lr, momentum=opts.momentum,
                                patience=opts.classifier_patience, seed=opts.seed, log=log)

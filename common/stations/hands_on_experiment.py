@@ -247,9 +247,10 @@ def assistance_summary(without: np.ndarray, with_: np.ndarray) -> dict:
         half = float(stats.t.ppf(0.975, n - 1) * red.std(ddof=1) / math.sqrt(n))
         p = float(stats.wilcoxon(without, with_).pvalue)
     else:
-        half, p = float("nan"), float("nan")
+        half, p = None, None  # undefined for one subject (JSON null)
+    ci = [round(mean - half, 3), round(mean + half, 3)] if half is not None else [None, None]
     return {"reduction_percent": np.round(red, 3).tolist(), "mean_reduction_percent": round(mean, 3),
-            "ci95": [round(mean - half, 3), round(mean + half, 3)], "wilcoxon_p": p, "subjects": n,
+            "ci95": ci, "wilcoxon_p": p, "subjects": n,
             "thesis": {"ci95": [9.3, 15.3], "wilcoxon_p": 1.2e-4, "subjects": 14}}
 
 
