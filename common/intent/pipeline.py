@@ -107,14 +107,22 @@ def train_all(train: IntentData, val: IntentData, out: str | Path, opts: TrainOp
             continue
         torch.manual_seed(opts.seed)
         net = make()
+        before = None
         if opts.resume and (out / f"{name}.json").is_file():
-            net.load_state_dict(load_model(out / name).net.state_dict())
+            old = load_model(out / name)
+            net.load_state_dict(old.net.state_dict())
+            before = old.meta.get("training")
             log(f"{name}: resuming from {out / name}.npz")
         log(f"{name}: SGD + momentum on {len(ctrain)} trajectories, batches of 100")
         res = train_classifier(net, (xt, lt), (xv, lv), epochs=opts.classifier_epochs, lr=lr, momentum=opts.momentum,
                                patience=opts.classifier_patience, seed=opts.seed, log=log)
+        training = res.to_dict()
+        if before:  # one history over all rounds (Fig. 6.7)
+            training = {**training, "history": {k: before["history"].get(k, []) + v for k, v in training["history"].items()},
+                        "epochs": before["epochs"] + res.epochs, "seconds": round(before["seconds"] + res.seconds, 2),
+                        "best_epoch": before["epochs"] + res.best_epoch, "rounds": before.get("rounds", 1) + 1}
         save_model(net, out / name, norm, {**common, "with_prediction": opts.with_prediction,
-                                           "classifier_trajectories": len(ctrain), "training": res.to_dict()})
+                                           "classifier_trajectories": len(ctrain), "training": training})
         summary[name] = {"val_accuracy": res.history["val_accuracy"][res.best_epoch - 1], "epochs": res.epochs,
                          "seconds": round(res.seconds, 1), "stopped": res.stopped}
         log(f"{name}: val accuracy {summary[name]['val_accuracy']:.4f} after {res.epochs} epochs, {res.seconds:.0f} s")
