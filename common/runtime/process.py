@@ -91,8 +91,10 @@ def run_station(role: str, scenario: Scenario, out_dir: str | Path) -> dict[str,
                             lockstep=lockstep, base_dir=scenario.base_dir) as transport:
             transport_box.append(transport)
             t0 = time.perf_counter()
-            transport.handshake(fingerprint(scenario), scenario.transport.startup_timeout)
-            log.info("%s: peer found after %.3f s", role, time.perf_counter() - t0)
+            run_id = transport.handshake(fingerprint(scenario), scenario.transport.startup_timeout)
+            node.set_run_id(run_id)
+            mlog.add_metadata("run", {"run_id": f"{run_id:016x}", "hellos_ignored": str(transport.hellos_ignored)})
+            log.info("%s: peer found after %.3f s, run %016x", role, time.perf_counter() - t0, run_id)
             # One time base (also in lockstep, where it is only stated: times stay simulated).
             time_base = transport.synchronise_clocks(lead_s=START_LEAD_S,
                                                      timeout_s=scenario.transport.startup_timeout)
@@ -106,8 +108,10 @@ def run_station(role: str, scenario: Scenario, out_dir: str | Path) -> dict[str,
                     stats = realtime_loop(node, transport, time_base=time_base)
             finally:
                 transport.bye()
-        report = {"role": role, "clock": scenario.scenario.clock, "loop": stats.as_dict(),
-                  "channel": node.counters(), "time_base": time_base.as_dict(), "node": repr(node)}
+        report = {"role": role, "clock": scenario.scenario.clock, "run_id": f"{run_id:016x}",
+                  "hellos_ignored": transport.hellos_ignored, "loop": stats.as_dict(),
+                  "channel": node.counters(), "safety": node.safety_counters(),
+                  "time_base": time_base.as_dict(), "node": repr(node)}
         (out / f"{role}.json").write_text(json.dumps(report, indent=2))
         return report
     finally:
