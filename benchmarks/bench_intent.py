@@ -7,6 +7,7 @@ same loop, as fast as it goes:
 
 - ``stub``: a fixed estimate (no networks at all);
 - ``networks``: the shipped predictor + LSTM on the inference thread, real time (never waited for);
+- ``process``: the same in their own process (``ProcessInferenceWorker``: no shared GIL);
 - ``inline``: the same networks called on the control thread (what the worker avoids).
 
 For each, the step time over all ticks and over the ticks that hand a sample to the
@@ -19,19 +20,19 @@ Run:  ``.venv/bin/python benchmarks/bench_intent.py [--seconds 20]``
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import time
 
 import numpy as np
 import torch
-from teleop.common.intent.assist import Admittance, Assistance
+from teleop.common.intent.assist import Admittance, Assistance, WorkspaceMap
 from teleop.common.intent.data import DEFAULT_GOALS
-from teleop.common.stations.hands_on_experiment import load_assist_scenario, make_subjects, _segments
-from teleop.common.intent.models import IntentEstimator, load_models
+from teleop.common.intent.models import IntentEstimator, load_models, make_estimator
 from teleop.common.intent.models_stub import FixedEstimate
-from teleop.common.intent.assist import WorkspaceMap
-from teleop.common.intent.worker import InferenceWorker
+from teleop.common.intent.worker import InferenceWorker, ProcessInferenceWorker
 from teleop.common.stations.hands_on import AssistedLoop, HandsOnArm, SimulatedHuman
+from teleop.common.stations.hands_on_experiment import _segments, load_assist_scenario, make_subjects
 
 
 class _Inline:
@@ -64,6 +65,9 @@ def run(kind: str, seconds: float, nets) -> tuple[np.ndarray, np.ndarray]:
         worker = InferenceWorker(FixedEstimate(np.array([0.1, 0.7, 0.1, 0.1])), lockstep=False)
     elif kind == "networks":
         worker = InferenceWorker(IntentEstimator(nets["predictor"], nets["lstm"]), lockstep=False)
+    elif kind == "process":
+        worker = ProcessInferenceWorker(functools.partial(make_estimator, None, "lstm"))
+        time.sleep(5.0)  # let the child import torch and load the models before timing
     else:
         worker = _Inline(IntentEstimator(nets["predictor"], nets["lstm"]))
     goals = np.array([wmap.to_robot(g) for g in DEFAULT_GOALS])
@@ -95,7 +99,7 @@ def main() -> None:
     print(f"load average {os.getloadavg()[0]:.2f}; networks per 5 Hz sample: median {1e3 * np.median(ts):.3f} ms, "
           f"p99 {1e3 * np.percentile(ts, 99):.3f} ms")
     print(f"{'run':10s} {'all ticks: median':>18s} {'p99':>8s} {'max':>8s} | {'sample ticks: median':>21s} {'p99':>8s} {'max':>8s}  [ms]")
-    for kind in ("stub", "networks", "inline"):
+    for kind in ("stub", "networks", "process", "inline"):
         dt, st = run(kind, args.seconds, nets)
         a, s = dt * 1e3, dt[st] * 1e3
         print(f"{kind:10s} {np.median(a):18.3f} {np.percentile(a, 99):8.3f} {a.max():8.3f} | "

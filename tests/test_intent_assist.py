@@ -179,3 +179,30 @@ def test_admittance_station_tracks_f_over_d_and_keeps_orientation() -> None:
     import pinocchio as pin
 
     assert np.linalg.norm(pin.log3(R @ R0.T)) < np.radians(2.0)  # orientation held within 2 deg
+
+
+def test_process_worker_never_blocks_and_answers() -> None:
+    import functools
+
+    from teleop.common.intent.worker import ProcessInferenceWorker
+
+    w = ProcessInferenceWorker(functools.partial(FixedEstimate, SURE_G1), lockstep=False)
+    try:
+        w.submit(0, np.ones(3), np.zeros(3))
+        t0 = time.perf_counter()
+        w.poll(1)
+        assert time.perf_counter() - t0 < 0.05  # polling does not wait for the child
+        deadline = time.perf_counter() + 30.0
+        while w.poll(2) is None and time.perf_counter() < deadline:
+            time.sleep(0.05)
+        est = w.poll(3)
+        np.testing.assert_allclose(est.probabilities, SURE_G1)
+        np.testing.assert_allclose(est.predicted_position, np.ones(3))
+    finally:
+        w.close()
+    lock = ProcessInferenceWorker(functools.partial(FixedEstimate, SURE_G1), lockstep=True, latency=2)
+    try:
+        lock.submit(0, np.zeros(3), np.zeros(3))
+        assert lock.poll(1) is None and lock.poll(2) is not None
+    finally:
+        lock.close()

@@ -19,7 +19,8 @@ from .normalise import Normaliser
 
 torch = require_torch()
 
-__all__ = ["FORMAT", "SHIPPED", "LoadedModel", "save_model", "load_model", "load_models", "IntentEstimator", "NAMES"]
+__all__ = ["FORMAT", "SHIPPED", "LoadedModel", "save_model", "load_model", "load_models", "IntentEstimator", "NAMES",
+           "make_estimator"]
 
 FORMAT = "teleop.intent.model/1"
 SHIPPED = Path(__file__).parent / "models"
@@ -115,3 +116,11 @@ class IntentEstimator:
         p = np.exp(logp.numpy()[0, 0].astype(float))
         state = self.norm.inverse(pred.numpy()[0, 0])
         return Estimate(p / p.sum(), state[:3], state[3:])
+
+
+def make_estimator(directory: str | Path | None = None, classifier: str = "lstm") -> IntentEstimator:
+    """An estimator from a model folder (default: the shipped models); picklable by reference."""
+    models = load_models(directory)
+    if classifier not in models:
+        raise ConfigError("classifier", f"no {classifier} model in {directory or SHIPPED}")
+    return IntentEstimator(models["predictor"], models[classifier])

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["InferenceWorker"]
+__all__ = ["InferenceWorker", "ProcessInferenceWorker"]
 
 
 @dataclass
@@ -94,3 +94,72 @@ class InferenceWorker:
     def close(self) -> None:
         self._jobs.put(None)
         self._thread.join(timeout=5.0)
+
+
+def _serve(factory, conn) -> None:  # the inference process's main loop
+    try:
+        import torch
+
+        torch.set_num_threads(1)
+    except ImportError:  # pragma: no cover
+        pass
+    est = factory()
+    while True:
+        msg = conn.recv()
+        if msg is None:
+            return
+        tick, pos, vel, reset = msg
+        if reset:
+            est.reset()
+        conn.send((tick, est.step(pos, vel)))
+
+
+class ProcessInferenceWorker:
+    """:class:`InferenceWorker`'s interface with the networks in their own *process*.
+
+    A thread shares the GIL with the control loop (the networks' small torch calls hold
+    it, so the tick that hands over a sample runs slower); a process does not.
+    ``factory`` is a picklable callable returning the estimator (built in the child,
+    e.g. ``functools.partial(make_estimator, models_dir, "lstm")``).
+    """
+
+    def __init__(self, factory, *, lockstep: bool = False, latency: int = 1) -> None:
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_serve, args=(factory, child), name="intent-inference", daemon=True)
+        self._proc.start()
+        self.lockstep, self.latency = lockstep, int(latency)
+        self._pending: list[int] = []
+        self.latest = None
+
+    def submit(self, tick: int, pos: np.ndarray, vel: np.ndarray, reset: bool = False) -> None:
+        self._pending.append(tick)
+        self._conn.send((tick, np.array(pos, dtype=float), np.array(vel, dtype=float), reset))
+
+    def _take(self) -> None:
+        t, est = self._conn.recv()
+        self._pending.remove(t)
+        self.latest = est
+
+    def poll(self, tick: int):
+        """The estimate in force at ``tick`` (None before the first); never blocks unless lockstep."""
+        if not self._proc.is_alive():
+            raise RuntimeError("intent inference process died")
+        if self.lockstep:
+            while self._pending and self._pending[0] <= tick - self.latency:
+                self._take()
+        else:
+            while self._conn.poll():
+                self._take()
+        return self.latest
+
+    def close(self) -> None:
+        try:
+            self._conn.send(None)
+        except (BrokenPipeError, OSError):
+            pass
+        self._proc.join(timeout=5.0)
+        if self._proc.is_alive():
+            self._proc.terminate()
