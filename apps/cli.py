@@ -21,6 +21,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "sim": ("teleop.sim", "run a chapter-3 MPSMC simulation scenario"),
     "tune": ("teleop.tune", "Llewellyn tuning and stability certificate (Sec. 4.4-4.5)"),
     "matrix": ("teleop.matrix", "run a delay-injection test matrix"),
+    "certs": ("teleop.certs", "make a CA and master/slave/router certificates (authenticated runs)"),
+    "router": ("teleop.router", "run a Zenoh router from a JSON5 config (stand-in for zenohd)"),
     "intent": ("teleop.intent", "user-intention estimation and assistance (ch. 6): data, train, eval, assist"),
 }
 

@@ -62,6 +62,11 @@ REJECT_LOG_PER_S = 200
 EventSink = Callable[[dict[str, Any]], None]
 
 
+#: sequence numbers kept for the duplicate check (memory stays flat over long runs): a
+#: packet this far behind the newest counts as a duplicate (8 s of reordering at 1 kHz)
+SEEN_WINDOW = 8192
+
+
 @dataclass
 class LinkStats:
     """Counters of one direction, as seen by its receiver."""
