@@ -23,6 +23,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "matrix": ("teleop.matrix", "run a delay-injection test matrix"),
     "certs": ("teleop.certs", "make a CA and master/slave/router certificates (authenticated runs)"),
     "router": ("teleop.router", "run a Zenoh router from a JSON5 config (stand-in for zenohd)"),
+    "intent": ("teleop.intent", "user-intention estimation and assistance (ch. 6): data, train, eval, assist"),
 }
 
 
