@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -108,4 +109,9 @@ def test_deploy_scenarios_load() -> None:
     files = sorted(root.glob("*.toml"))
     assert files, "deploy/scenarios has example scenarios"
     for f in files:
-        load_scenario(f)
+        if "assist" in tomllib.loads(f.read_text()):  # the hands-on experiment of Sec. 6.4
+            from teleop.common.stations.hands_on_experiment import load_assist_scenario
+
+            load_assist_scenario(f)
+        else:
+            load_scenario(f)
