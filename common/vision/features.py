@@ -1,0 +1,134 @@
+"""Image features of chapter 5 and their Jacobians in the joint velocities (5.2)-(5.3).
+
+All features are in pixels of a :class:`~.camera.PinholeCamera`. A camera pose is its
+rotation ``R`` (columns x_c, y_c, z_c in the world) and origin ``o``; its world Jacobian
+``J_c`` (6, n) maps joint velocities to (ȯ, ω) in the world, so the camera twist in
+F_c is ``J_c^c q̇ = blockdiag(Rᵀ, Rᵀ) J_c q̇`` (5.2).
+
+* Points fixed in the world (goal and occluder vertices): ``ṗ = L J_c^c q̇ = P_c q̇`` (5.2).
+* The teleoperated tool point (5.3): ``ṗ_t = L [v_c − v_t^c; ω_c]`` with
+  ``v_t^c = Rᵀ J_t q̇_t``, so ``P_t,t = L[:, :3] (−Rᵀ) J_t`` next to ``P_c,t = L J_c^c``.
+* Polygon features (goal and occluder): area ``a`` and centroid ``p_com`` of the
+  projected polygon. For a polygon these image moments are exact functions of its
+  vertices (shoelace formulae), so their interaction matrices are the chain rule
+  ``∂a/∂p_i · P_i`` through the vertices' own (the moments of [120] reduce to these
+  for polygonal regions).
+* The occluder's image region is the convex hull of its projected vertices (the
+  silhouette of a convex solid), :func:`convex_hull`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .camera import PinholeCamera
+
+__all__ = ["camera_jacobian", "convex_hull", "pixel_interaction", "polygon_moments", "polygon_features",
+           "tool_point_features", "world_point_features"]
+
+
+def camera_jacobian(R: np.ndarray, J_c: np.ndarray) -> np.ndarray:
+    """J_c^c of (5.2): the world Jacobian (6, n) of (ȯ, ω) expressed in F_c."""
+    out = np.empty_like(J_c, dtype=float)
+    out[:3] = R.T @ J_c[:3]
+    out[3:] = R.T @ J_c[3:]
+    return out
+
+
+def pixel_interaction(cam: PinholeCamera, P_c: np.ndarray) -> np.ndarray:
+    """Pixel interaction matrices (m, 2, 6) of points (m, 3) in F_c [(v_c, ω_c) → (u̇, v̇)]."""
+    P = np.atleast_2d(P_c)
+    Z = P[:, 2]
+    x, y = P[:, 0] / Z, P[:, 1] / Z
+    zero = np.zeros_like(Z)
+    Lx = np.stack([-1.0 / Z, zero, x / Z, x * y, -(1.0 + x * x), y], axis=1)
+    Ly = np.stack([zero, -1.0 / Z, y / Z, 1.0 + y * y, -x * y, -x], axis=1)
+    return np.stack([cam.fu * Lx, cam.fv * Ly], axis=1)
+
+
+def world_point_features(cam: PinholeCamera, R: np.ndarray, o: np.ndarray, J_c: np.ndarray,
+                         P_w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pixels (m, 2), ``P_c = L J_c^c`` (m, 2, n) (5.2) and depths (m,) of world points (m, 3)."""
+    P_c = (np.atleast_2d(P_w) - o) @ R
+    L = pixel_interaction(cam, P_c)
+    return cam.project(P_c), L @ camera_jacobian(R, J_c), P_c[:, 2].copy()
+
+
+def tool_point_features(cam: PinholeCamera, R: np.ndarray, o: np.ndarray, J_c: np.ndarray, P_t: np.ndarray,
+                        J_t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """The tool point of (5.3): pixel p_t (2,), P_c,t (2, n_c), P_t,t (2, n_t), depth.
+
+    ``J_t`` (3, n_t) is the tool point's world translational Jacobian in the
+    teleoperated arm's joints; ``ṗ_t = P_c,t q̇_c + P_t,t q̇_t``.
+    """
+    P_c = (np.asarray(P_t, float) - o) @ R
+    L = pixel_interaction(cam, P_c)[0]
+    P_ct = L @ camera_jacobian(R, J_c)
+    P_tt = L[:, :3] @ (-R.T @ J_t)
+    return cam.project(P_c)[0], P_ct, P_tt, float(P_c[2])
+
+
+def polygon_moments(p: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+    """Area, centroid and their gradients for a simple polygon with vertices ``p`` (m, 2).
+
+    Shoelace: ``a = ½ Σ (u_i v_{i+1} − u_{i+1} v_i)`` (signed, taken positive), centroid
+    ``c = (1/6a) Σ (p_i + p_{i+1}) cr_i`` with ``cr_i = u_i v_{i+1} − u_{i+1} v_i``.
+
+    Returns:
+        ``(a, c, da, dc)``: area [px²], centroid (2,), ``da`` (m, 2) = ∂a/∂p_i, ``dc``
+        (2, m, 2) = ∂c/∂p_i.
+    """
+    p = np.asarray(p, float)
+    m = len(p)
+    q = np.roll(p, -1, axis=0)                      # p_{i+1}
+    cr = p[:, 0] * q[:, 1] - q[:, 0] * p[:, 1]
+    A2 = cr.sum()                                   # 2 a (signed)
+    sgn = 1.0 if A2 >= 0 else -1.0
+    a = 0.5 * abs(A2)
+    S = ((p + q) * cr[:, None]).sum(axis=0)         # 6 a_signed c
+    c = S / (3.0 * A2) if A2 != 0 else p.mean(axis=0)
+    # ∂cr_i/∂p_i = (v_{i+1}, −u_{i+1}); ∂cr_{i−1}/∂p_i = (−v_{i−1}, u_{i−1})
+    r = np.roll(p, 1, axis=0)                       # p_{i−1}
+    dcr_self = np.column_stack([q[:, 1], -q[:, 0]])
+    dcr_prev = np.column_stack([-r[:, 1], r[:, 0]])
+    dA2 = dcr_self + dcr_prev                       # ∂(2a_signed)/∂p_i
+    da = 0.5 * sgn * dA2
+    # S = Σ_j (p_j + p_{j+1}) cr_j: ∂S/∂p_i = (cr_i + cr_{i−1}) I + (p_i + p_{i+1}) ⊗ dcr_self
+    #                                            + (p_{i−1} + p_i) ⊗ dcr_prev
+    crp = np.roll(cr, 1)
+    dS = np.zeros((2, m, 2))
+    for i in range(m):
+        dS[:, i, :] = (cr[i] + crp[i]) * np.eye(2) + np.outer(p[i] + q[i], dcr_self[i]) \
+            + np.outer(r[i] + p[i], dcr_prev[i])
+    dc = (dS - S[:, None, None] * dA2[None, :, :] / A2) / (3.0 * A2) if A2 != 0 else np.zeros((2, m, 2))
+    return a, c, da, dc
+
+
+def polygon_features(p: np.ndarray, P: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+    """Area and centroid of the polygon of vertices ``p`` (m, 2) with Jacobians ``P`` (m, 2, n).
+
+    Returns ``(a, c, P_a (n,), P_com (2, n))``: ``ȧ = P_a q̇``, ``ċ = P_com q̇``.
+    """
+    a, c, da, dc = polygon_moments(p)
+    return a, c, np.einsum("ik,ikn->n", da, P), np.einsum("jik,ikn->jn", dc, P)
+
+
+def convex_hull(p: np.ndarray) -> np.ndarray:
+    """Indices of the convex hull of points (m, 2), counter-clockwise (monotone chain)."""
+    p = np.asarray(p, float)
+    order = sorted(range(len(p)), key=lambda i: (p[i, 0], p[i, 1]))
+
+    def turn(o: int, a: int, b: int) -> float:
+        return float((p[a, 0] - p[o, 0]) * (p[b, 1] - p[o, 1]) - (p[a, 1] - p[o, 1]) * (p[b, 0] - p[o, 0]))
+
+    lower: list[int] = []
+    for i in order:
+        while len(lower) >= 2 and turn(lower[-2], lower[-1], i) <= 0:
+            lower.pop()
+        lower.append(i)
+    upper: list[int] = []
+    for i in reversed(order):
+        while len(upper) >= 2 and turn(upper[-2], upper[-1], i) <= 0:
+            upper.pop()
+        upper.append(i)
+    return np.array(lower[:-1] + upper[:-1], dtype=int)

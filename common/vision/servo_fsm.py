@@ -1,0 +1,126 @@
+"""The four-state machine of the visual-servoed teleoperation (Sec. 5.4, Fig. 5.4).
+
+States: ``S_S`` setup (5.31), ``S_A`` approach (5.33), ``S_C`` conclusion (5.35),
+``S_O`` occlusion (5.38). Transitions, as the thesis states them:
+
+* S_S → S_A (5.32): ‖e_t‖ <= e_thr and ‖e_g,com‖ <= e_thr;
+* S_A → S_C (5.34): ‖e_t‖ <= e_thr and a_g >= a_g,thr;
+* S_C → S_S (5.36): a FoV constraint is active;
+* S_A → S_O, S_C → S_O (5.37): an occlusion constraint is active;
+* S_O → S_A / S_C (5.39): a straight image path from p_t to p_g exists, a_o < a_o,thr,
+  no occlusion constraint is active, and a_g < a_g,thr (→ S_A) or >= (→ S_C) (the
+  printed (5.39) is cut after its S_A branch; the S_C branch is its complement in a_g,
+  as the text before it says "depending on the goal area").
+
+Each state's controller is the set of tasks and weights of :data:`STATE_TASKS` (Table
+5.1 weights, by name); the station builds the QP rows. References (Fig. 5.5, Sec. 5.5):
+the FoV bounds sit 32/24 px inside the image, the tool's reference 80/60 px from the
+FoV corner of its nearest quadrant, the goal's 400/300 px from the same corner (the
+opposite quadrant), the goal's area reference a_g* = 16500 px².
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["FsmInputs", "FsmParams", "STATES", "STATE_TASKS", "ServoFsm", "quadrant_references"]
+
+STATES = ("S_S", "S_A", "S_C", "S_O")
+
+#: tasks of each state's cost ((5.31a), (5.33a), (5.35a), (5.38a)) and its constraints
+STATE_TASKS: dict[str, dict[str, tuple[str, ...]]] = {
+    "S_S": {"cost": ("e_t", "e_g_com"), "constraints": ("joint_limits", "fov_goal")},
+    "S_A": {"cost": ("e_t", "e_g_com", "tele", "e_phi"),
+            "constraints": ("joint_limits", "fov_goal", "fov_tool", "occlusion")},
+    "S_C": {"cost": ("e_g_com", "tele", "e_g_area", "e_phi"),
+            "constraints": ("joint_limits", "fov_goal", "fov_tool", "occlusion")},
+    "S_O": {"cost": ("pdot_t", "pdot_g_com", "tele", "e_o_com", "a_o", "v_cz"),
+            "constraints": ("joint_limits", "fov_goal", "fov_tool", "occlusion")},
+}
+
+
+@dataclass(frozen=True)
+class FsmParams:
+    """Table 5.1 (weights are the normalised Q's; thresholds in px, px²)."""
+
+    Q_t: float = 40.0 ** -2                   # px⁻² s² (times I_2)
+    Q_g_com: float = 40.0 ** -2               # px⁻² s² (times I_2)
+    Q_tele: float = 0.05                      # m⁻² s² (times I_3)
+    Q_o_com: tuple[float, float] = (0.8 / 640.0 ** 2, 0.8 / 480.0 ** 2)   # px⁻²
+    Q_o_area: float = 62500.0 ** -2           # px⁻⁴
+    Q_c_z: float = 0.1 * 0.05 ** -2           # m⁻² s²
+    #: the angle φ about z_c and the goal area have no Table 5.1 entry: chosen here
+    Q_phi: float = 1.0
+    Q_g_area: float = 16500.0 ** -2
+    e_thr: float = 5.0                        # px
+    a_g_thr: float = 14025.0                  # px²
+    a_o_thr: float = 62500.0                  # px²
+    a_g_ref: float = 16500.0                  # px² (Sec. 5.5)
+
+
+@dataclass(frozen=True)
+class FsmInputs:
+    """What one transition check reads (features measured at this tick)."""
+
+    e_t: float                # ‖p_t* − p_t‖ [px]
+    e_g_com: float            # ‖p_g,com* − p_g,com‖ [px]
+    a_g: float                # goal area [px²]
+    a_o: float                # occluder area [px²]
+    fov_active: bool          # a tool or goal FoV row binds
+    occlusion_active: bool    # an occlusion row binds
+    path_clear: bool          # a straight image path p_t → p_g misses the occluder
+
+
+@dataclass
+class ServoFsm:
+    """The state machine of Fig. 5.4, started in S_S; :meth:`step` returns the new state."""
+
+    params: FsmParams = field(default_factory=FsmParams)
+    state: str = "S_S"
+    #: (t, from, to) of every switch
+    transitions: list[tuple[float, str, str]] = field(default_factory=list)
+    visited: list[str] = field(default_factory=lambda: ["S_S"])
+
+    def next_state(self, x: FsmInputs) -> str:
+        """The state after this tick's inputs (5.32), (5.34), (5.36), (5.37), (5.39)."""
+        p, s = self.params, self.state
+        if s == "S_S":
+            return "S_A" if x.e_t <= p.e_thr and x.e_g_com <= p.e_thr else s
+        if s in ("S_A", "S_C") and x.occlusion_active:
+            return "S_O"
+        if s == "S_A":
+            return "S_C" if x.e_t <= p.e_thr and x.a_g >= p.a_g_thr else s
+        if s == "S_C":
+            return "S_S" if x.fov_active else s
+        # S_O
+        if x.path_clear and x.a_o < p.a_o_thr and not x.occlusion_active:
+            return "S_A" if x.a_g < p.a_g_thr else "S_C"
+        return s
+
+    def step(self, t: float, x: FsmInputs) -> str:
+        new = self.next_state(x)
+        if new != self.state:
+            self.transitions.append((float(t), self.state, new))
+            self.state = new
+            if self.visited[-1] != new:
+                self.visited.append(new)
+        return self.state
+
+
+def quadrant_references(p_t: np.ndarray, width: int = 640, height: int = 480,
+                        margin: tuple[float, float] = (32.0, 24.0), tool_offset: tuple[float, float] = (80.0, 60.0),
+                        goal_offset: tuple[float, float] = (400.0, 300.0)) -> tuple[np.ndarray, np.ndarray]:
+    """Tool and goal references (Fig. 5.5): the tool's in the quadrant nearest ``p_t``.
+
+    Offsets are from the FoV corner (``margin`` inside the image) of the tool's
+    quadrant; with the defaults the goal's falls in the opposite quadrant.
+    """
+    lo = np.array(margin, float)
+    hi = np.array([width, height], float) - lo
+    right = p_t[0] > width / 2.0
+    down = p_t[1] > height / 2.0
+    corner = np.array([hi[0] if right else lo[0], hi[1] if down else lo[1]])
+    sign = np.array([-1.0 if right else 1.0, -1.0 if down else 1.0])
+    return corner + sign * np.array(tool_offset), corner + sign * np.array(goal_offset)

@@ -1,0 +1,72 @@
+"""The four-state machine of Sec. 5.4 on hand-made feature sequences."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from teleop.common.vision.servo_fsm import STATE_TASKS, FsmInputs, FsmParams, ServoFsm, quadrant_references
+
+
+def _x(**kw):
+    base = dict(e_t=50.0, e_g_com=50.0, a_g=5000.0, a_o=20000.0, fov_active=False, occlusion_active=False,
+                path_clear=True)
+    base.update(kw)
+    return FsmInputs(**base)
+
+
+def test_nominal_reach_visits_setup_approach_occlusion_conclusion():
+    fsm = ServoFsm()
+    seq = [
+        _x(),                                             # regulating: stays in S_S
+        _x(e_t=4.0, e_g_com=6.0),                         # goal not yet there
+        _x(e_t=4.0, e_g_com=4.9),                         # (5.32) -> S_A
+        _x(e_t=3.0, e_g_com=3.0, a_g=9000.0),             # zooming in
+        _x(e_t=3.0, a_g=9500.0, occlusion_active=True),   # (5.37) -> S_O
+        _x(e_t=20.0, a_g=9500.0, path_clear=False),       # path still blocked
+        _x(e_t=20.0, a_g=9500.0, a_o=70000.0),            # occluder too large still
+        _x(e_t=20.0, a_g=9500.0, a_o=30000.0),            # (5.39) -> S_A (a_g small)
+        _x(e_t=6.0, a_g=15000.0),                         # error above e_thr
+        _x(e_t=4.0, a_g=15000.0),                         # (5.34) -> S_C
+        _x(e_t=80.0, a_g=16400.0),                        # tool free to move in S_C
+    ]
+    states = [fsm.step(0.1 * k, x) for k, x in enumerate(seq)]
+    assert states == ["S_S", "S_S", "S_A", "S_A", "S_O", "S_O", "S_O", "S_A", "S_A", "S_C", "S_C"]
+    assert fsm.visited == ["S_S", "S_A", "S_O", "S_A", "S_C"]
+    assert [(f, t) for _, f, t in fsm.transitions] == [("S_S", "S_A"), ("S_A", "S_O"), ("S_O", "S_A"),
+                                                        ("S_A", "S_C")]
+    assert fsm.transitions[0][0] == pytest.approx(0.2)
+
+
+def test_occlusion_exits_to_conclusion_with_a_large_goal_and_abort_returns_to_setup():
+    fsm = ServoFsm(state="S_C")
+    assert fsm.step(0.0, _x(a_g=15000.0, occlusion_active=True)) == "S_O"
+    # the constraint still binds: stay
+    assert fsm.step(0.1, _x(a_g=15000.0, occlusion_active=True)) == "S_O"
+    assert fsm.step(0.2, _x(a_g=15000.0)) == "S_C"
+    # (5.36) the user leaves the FoV
+    assert fsm.step(0.3, _x(a_g=15000.0, fov_active=True)) == "S_S"
+    # FoV activity alone does not leave S_A, nor occlusion activity S_S
+    fsm2 = ServoFsm(state="S_A")
+    assert fsm2.step(0.0, _x(fov_active=True)) == "S_A"
+    fsm3 = ServoFsm()
+    assert fsm3.step(0.0, _x(occlusion_active=True)) == "S_S"
+
+
+def test_thresholds_are_table_5_1():
+    p = FsmParams()
+    assert (p.e_thr, p.a_g_thr, p.a_o_thr, p.a_g_ref) == (5.0, 14025.0, 62500.0, 16500.0)
+    assert p.Q_t == pytest.approx(1 / 1600) and p.Q_c_z == pytest.approx(40.0)
+    assert "occlusion" not in STATE_TASKS["S_S"]["constraints"]
+    assert "e_phi" not in STATE_TASKS["S_O"]["cost"] and "e_t" not in STATE_TASKS["S_C"]["cost"]
+
+
+def test_quadrant_references_follow_the_tool():
+    t, g = quadrant_references(np.array([100.0, 100.0]))
+    np.testing.assert_allclose(t, [112.0, 84.0])
+    np.testing.assert_allclose(g, [432.0, 324.0])
+    t, g = quadrant_references(np.array([600.0, 400.0]))
+    np.testing.assert_allclose(t, [528.0, 396.0])
+    np.testing.assert_allclose(g, [208.0, 156.0])
+    # goal in the opposite quadrant
+    assert (t[0] > 320) != (g[0] > 320) and (t[1] > 240) != (g[1] > 240)
