@@ -11,7 +11,7 @@ from teleop.common.analysis.metrics import run_metrics
 from teleop.common.runtime.mcaplog import read_arrays
 from teleop.common.scenario.config import Scenario
 
-__all__ = ["delay_stats", "fixture_summary", "summarize_run"]
+__all__ = ["delay_stats", "fixture_summary", "summarize_run", "vision_summary"]
 
 
 def delay_stats(rx: dict[str, np.ndarray]) -> dict[str, Any]:
@@ -65,6 +65,47 @@ def fixture_summary(topics: dict[str, dict[str, np.ndarray]], dt: float) -> dict
     return {"fixtures": fixtures, "feedback": feedback}
 
 
+def vision_summary(topics: dict[str, dict[str, np.ndarray]]) -> dict[str, Any]:
+    """``vision`` of summary.json from the ``dual_arm`` slave's ``/vision`` topic (chapter 5).
+
+    ``occluded_frames``: ticks in which the occluder hides the tool point or the goal's
+    top centre, judged by ray casting in the MuJoCo scene (``mj_ray``), not by the
+    controller's features; ``fov_violations``: ticks after the first switch out of S_S in
+    which the tool point or the goal centroid lies outside the image (the tool may start
+    outside, Sec. 5.4.1); ``states_visited`` (in order, repeats collapsed),
+    ``transitions`` [[t, from, to], ...], ``goal_reached`` (the tool within the goal
+    radius of the goal's top at some tick), ``time_to_goal_s``, ``tracking_rms`` (of the
+    camera-frame tool velocity against the commanded one [m/s], while teleoperated).
+    """
+    c = topics.get("/vision")
+    if not c or not len(c.get("t", ())):
+        return {}
+    t = np.asarray(c["t"], dtype=float)
+    st = [str(x) for x in c["state"]]
+    hidden = np.asarray(c["hidden_tool"], dtype=bool) | np.asarray(c["hidden_goal"], dtype=bool)
+    started = np.array([x != "S_S" for x in st])
+    after = np.maximum.accumulate(started) if started.size else started
+    fov_bad = after & ~np.asarray(c["in_fov"], dtype=bool)
+    visited: list[str] = []
+    transitions: list[list[Any]] = []
+    for i, x in enumerate(st):
+        if not visited or visited[-1] != x:
+            if visited:
+                transitions.append([float(t[i]), visited[-1], x])
+            visited.append(x)
+    reached = np.asarray(c["goal_reached"], dtype=bool)
+    tele = after
+    vm = np.asarray(c["v_m_c"], dtype=float)[tele]
+    vs = np.asarray(c["v_s_c"], dtype=float)[tele]
+    rms = float(np.sqrt(np.mean(np.sum((vm - vs) ** 2, axis=1)))) if vm.size else float("nan")
+    return {"vision": {
+        "occluded_frames": int(hidden.sum()), "fov_violations": int(fov_bad.sum()),
+        "states_visited": visited, "transitions": transitions, "goal_reached": bool(reached.any()),
+        "time_to_goal_s": float(t[np.argmax(reached)]) if reached.any() else None,
+        "tracking_rms": rms,
+        "min_goal_distance_m": float(np.min(c["goal_distance"]))}}
+
+
 def _time_base(reports: dict[str, Any]) -> dict[str, Any]:
     """The run's common time base: the slave's clock offset to the master's and its
     uncertainty (the bound of the best ping-pong), and the common start instant."""
@@ -109,5 +150,6 @@ def summarize_run(scenario: Scenario, out_dir: str | Path) -> dict[str, Any]:
         "metrics": metrics,
     }
     summary.update(fixture_summary(s, 1.0 / scenario.slave.rate))
+    summary.update(vision_summary(s))
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary

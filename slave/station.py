@@ -24,6 +24,7 @@ from teleop.common.scenario.config import Scenario
 from teleop.common.stations.base import SlaveStation
 from teleop.slave.arm import ArmSlave
 from teleop.slave.environment import Wall
+from teleop.slave.dual_arm import DualArmSlave
 from teleop.slave.position import PositionSlave
 
 __all__ = ["IdealSlave", "SLAVE_STATIONS", "make_slave_station"]
@@ -89,8 +90,10 @@ class IdealSlave(SlaveStation):
 
 
 #: station kind -> class (``arm``: the MPSMC-driven 7-DoF arm of :mod:`teleop.slave.arm`;
-#: ``position``: the position-controlled arm with virtual fixtures of :mod:`teleop.slave.position`)
-SLAVE_STATIONS: dict[str, type[SlaveStation]] = {"ideal": IdealSlave, "arm": ArmSlave, "position": PositionSlave}
+#: ``position``: the position-controlled arm with virtual fixtures of :mod:`teleop.slave.position`;
+#: ``dual_arm``: the visual-servoed dual-arm slave of chapter 5, :mod:`teleop.slave.dual_arm`)
+SLAVE_STATIONS: dict[str, type[SlaveStation]] = {"ideal": IdealSlave, "arm": ArmSlave, "position": PositionSlave,
+                                                 "dual_arm": DualArmSlave}
 
 
 def make_slave_station(scenario: Scenario) -> SlaveStation:

@@ -164,3 +164,13 @@ def test_edge_row_is_the_criterion_it_states():
 
         assert r.value == pytest.approx(crit(r.s), rel=1e-9, abs=1e-6)
         assert r.value <= min(crit(s) for s in np.linspace(0, 1, 201)) + 1e-6
+
+
+def test_straight_path_test_against_the_polygon():
+    from teleop.common.vision.occlusion import segment_crosses_polygon
+
+    sq = _square(np.array([0.0, 0.0]), 1.0)
+    assert segment_crosses_polygon(np.array([-3.0, 0.0]), np.array([3.0, 0.2]), sq)
+    assert not segment_crosses_polygon(np.array([-3.0, 1.5]), np.array([3.0, 1.2]), sq)
+    assert not segment_crosses_polygon(np.array([-3.0, 0.0]), np.array([-1.5, 0.0]), sq)
+    assert segment_crosses_polygon(np.array([-3.0, 0.0]), np.array([0.0, 0.0]), sq[::-1])

@@ -146,6 +146,31 @@ def inside_convex(p: np.ndarray, poly: np.ndarray, margin: float = 0.0) -> bool:
     return bool(np.all(dist > margin) or np.all(dist < -margin))
 
 
-def segment_crosses_polygon(p0: np.ndarray, p1: np.ndarray, poly: np.ndarray, samples: int = 64) -> bool:
-    """Whether the straight image path p0 → p1 passes through the convex polygon (S_O exit, Sec. 5.4.4)."""
-    return any(inside_convex(p0 + s * (p1 - p0), poly) for s in np.linspace(0.0, 1.0, samples))
+def segment_crosses_polygon(p0: np.ndarray, p1: np.ndarray, poly: np.ndarray) -> bool:
+    """Whether the straight image path p0 → p1 passes through the convex polygon's interior
+    (S_O exit, Sec. 5.4.4): Cyrus-Beck clipping of the segment against the edges."""
+    poly = np.asarray(poly, float)
+    q = np.roll(poly, -1, axis=0)
+    e = q - poly
+    c = poly.mean(axis=0)
+    # inward normals (either orientation)
+    nrm = np.column_stack([-e[:, 1], e[:, 0]])
+    flip = np.einsum("ij,ij->i", nrm, c - poly) < 0
+    nrm[flip] *= -1.0
+    d = np.asarray(p1, float) - np.asarray(p0, float)
+    num = np.einsum("ij,ij->i", nrm, np.asarray(p0, float) - poly)   # >= 0 inside that edge
+    den = nrm @ d
+    lo, hi = 0.0, 1.0
+    for nu, de in zip(num, den):
+        if abs(de) < 1e-12:
+            if nu <= 0:
+                return False
+            continue
+        s = -nu / de
+        if de > 0:
+            lo = max(lo, s)
+        else:
+            hi = min(hi, s)
+        if lo >= hi:
+            return False
+    return hi - lo > 1e-9

@@ -47,7 +47,7 @@ class FsmParams:
 
     Q_t: float = 40.0 ** -2                   # px⁻² s² (times I_2)
     Q_g_com: float = 40.0 ** -2               # px⁻² s² (times I_2)
-    Q_tele: float = 0.05                      # m⁻² s² (times I_3)
+    Q_tele: float = 0.05 ** -2                # m⁻² s² (times I_3); printed 1·0.05, read as 0.05⁻² like Q_c,z
     Q_o_com: tuple[float, float] = (0.8 / 640.0 ** 2, 0.8 / 480.0 ** 2)   # px⁻²
     Q_o_area: float = 62500.0 ** -2           # px⁻⁴
     Q_c_z: float = 0.1 * 0.05 ** -2           # m⁻² s²

@@ -1,0 +1,230 @@
+"""The visual-servo controllers of the four states (5.31)-(5.38) as one QP over all joints.
+
+The decision variable is the joint velocity q̇ of both arms (camera arm and
+teleoperated arm stacked, 14 for two 7-DoF arms): the controller emits velocity
+references that the position-controlled arms integrate. (The thesis writes the same
+tasks at acceleration level on the integrator chain (3.32) and turns the constraints
+into (5.18) by Grönwall's lemma; at velocity level the constraint is (5.14) itself
+and each regulation task is the first-order error dynamics ``ṡ = k (s* − s)`` (5.4).)
+
+Cost: ``Σ_i ||A_i q̇ − b_i||²_{Q_i}`` over the state's tasks (:data:`~.servo_fsm.STATE_TASKS`)
+with Table 5.1's normalised weights. The weights stated on feature *rates*
+(Q_t, Q_g,com, Q_t,tele, Q_c,z; units with s²) weigh the rate residual directly; those
+stated on feature *values* (Q_o,com, Q_o,area) weigh the value's error, so on the rate
+residual ``P q̇ − k e`` they enter as Q / k² (one unit of rate error buys 1/k of value).
+Q_t,tele is printed ``1 · 0.05 I_3 m⁻² s²``; read, like Q_c,z, as 0.05⁻² (a 0.05 m/s
+normalisation: the superscript is lost in the print). A small posture term keeps the
+self-motion of both arms from drifting.
+
+Constraints: joint position limits as velocity bounds, the FoV band ``p_lo <= p <= p_hi``
+for the tool point and the goal's centroid (first-order barriers), and the robust
+occlusion rows (5.20)-(5.22) of :mod:`.occlusion` for the tool point and the goal
+centroid against the occluder's silhouette whenever the occluder is nearer to the
+camera than the point.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .camera import PinholeCamera
+from .features import camera_jacobian, convex_hull, polygon_features, tool_point_features, world_point_features
+from .occlusion import EdgeRow, occlusion_rows, segment_crosses_polygon
+from .servo_fsm import STATE_TASKS, FsmInputs, FsmParams
+
+__all__ = ["ServoGains", "ServoInputs", "ServoOutput", "VisualServo"]
+
+
+@dataclass(frozen=True)
+class ServoGains:
+    """Gains and bounds of the velocity-level tasks and constraints."""
+
+    k_feature: float = 2.0          # [1/s] image features (5.4)
+    k_area: float = 1.0             # [1/s] areas
+    k_phi: float = 2.0              # [1/s] camera roll
+    k_fov: float = 5.0              # [1/s] FoV barrier
+    k_limit: float = 5.0            # [1/s] joint-limit barrier
+    qd_max: float = 1.5             # [rad/s]
+    t_b: float = 0.3                # [s] braking time of (5.8)
+    noise: float = 2.0              # ρ_p [px] (5.19)
+    rate_noise: float = 20.0        # ρ_v [px/s] (5.19)
+    fov_lower: tuple[float, float] = (32.0, 24.0)
+    fov_upper: tuple[float, float] = (608.0, 456.0)
+    posture: float = 1e-4           # weight of q̇ = k (q0 − q)
+    k_posture: float = 0.5
+    occlusion: bool = True          # the occlusion rows (off: to show what they do)
+    phi_weight: float = 100.0       # Q_φ [s²/rad²] (no Table 5.1 entry)
+    area_weight: float = 2000.0 ** -2   # Q_g,area on the rate [s²/px⁴] (no Table 5.1 entry)
+    #: Q_t,tele multiplier: at velocity level S_O's eight image tasks outnumber the camera's
+    #: six d.o.f. and, at Table 5.1's weight, would slow the tool (the thesis keeps tracking)
+    tele_factor: float = 10.0
+    #: Q_o,com and Q_o,area multiplier (on the value-to-rate conversion Q / k²)
+    occluder_factor: float = 1.0
+
+
+@dataclass
+class ServoInputs:
+    """One tick's geometry (world frame) and references."""
+
+    R_c: np.ndarray                 # camera rotation (3, 3)
+    o_c: np.ndarray                 # camera origin (3,)
+    J_c: np.ndarray                 # camera Jacobian (6, n), zero on the tool arm's columns
+    p_tool: np.ndarray              # tool point (3,)
+    J_tool: np.ndarray              # its translational Jacobian (3, n), zero on the camera arm's
+    goal: np.ndarray                # goal vertices (m, 3)
+    occluder: np.ndarray            # occluder vertices (k, 3)
+    q: np.ndarray
+    qd: np.ndarray
+    q_lower: np.ndarray
+    q_upper: np.ndarray
+    q0: np.ndarray
+    v_tele: np.ndarray              # tool velocity the master asks for, world (3,) [m/s]
+    R0_c: np.ndarray = field(default_factory=lambda: np.eye(3))   # camera orientation of the roll reference
+    p_t_ref: np.ndarray = field(default_factory=lambda: np.array([112.0, 84.0]))
+    p_g_ref: np.ndarray = field(default_factory=lambda: np.array([432.0, 324.0]))
+    p_o_ref: np.ndarray = field(default_factory=lambda: np.array([432.0, 84.0]))
+    a_g_ref: float = 16500.0
+    noise_px: np.ndarray | None = None  # measurement noise added to all features (m+k+1, 2), or None
+
+
+@dataclass
+class ServoOutput:
+    qd: np.ndarray
+    status: str
+    p_t: np.ndarray
+    p_g: np.ndarray
+    a_g: float
+    p_o: np.ndarray
+    a_o: float
+    occluder_poly: np.ndarray
+    occlusion_active: bool
+    fov_active: bool
+    path_clear: bool
+    min_occlusion_value: float
+    fsm_inputs: FsmInputs
+
+
+def camera_roll(R0: np.ndarray, R: np.ndarray) -> float:
+    """The camera's angle φ about its optical axis from the start orientation ``R0``:
+    with R = R0 R_z(φ) R', φ̇ = ω_z^c (to first order)."""
+    Rr = R0.T @ R
+    return float(math.atan2(Rr[1, 0] - Rr[0, 1], Rr[0, 0] + Rr[1, 1]))
+
+
+class VisualServo:
+    """Builds and solves the QP of the current state (module docstring)."""
+
+    def __init__(self, cam: PinholeCamera, n: int, params: FsmParams | None = None,
+                 gains: ServoGains | None = None, solver: str = "piqp") -> None:
+        self.cam, self.n = cam, n
+        self.p = params or FsmParams()
+        self.g = gains or ServoGains()
+        self.solver = solver
+
+    def step(self, state: str, x: ServoInputs) -> ServoOutput:
+        from qpsolvers import solve_qp
+
+        cam, g, p, n = self.cam, self.g, self.p, self.n
+        noise = x.noise_px
+        m = len(x.goal)
+        p_t, P_t = self._tool(x)
+        pg_v, Pg_v, Zg = world_point_features(cam, x.R_c, x.o_c, x.J_c, x.goal)
+        po_v, Po_v, Zo = world_point_features(cam, x.R_c, x.o_c, x.J_c, x.occluder)
+        if noise is not None:
+            p_t = p_t + noise[0]
+            pg_v = pg_v + noise[1:1 + m]
+            po_v = po_v + noise[1 + m:1 + m + len(po_v)]
+        hg = convex_hull(pg_v)
+        a_g, c_g, Pa_g, Pc_g = polygon_features(pg_v[hg], Pg_v[hg])
+        ho = convex_hull(po_v)
+        poly, Ppoly = po_v[ho], Po_v[ho]
+        a_o, c_o, Pa_o, Pc_o = polygon_features(poly, Ppoly)
+        Jcc = camera_jacobian(x.R_c, x.J_c)
+        tasks: list[tuple[np.ndarray, np.ndarray, float]] = []
+        names = STATE_TASKS[state]["cost"]
+        kf = g.k_feature
+        e_t = x.p_t_ref - p_t
+        e_g = x.p_g_ref - c_g
+        for name in names:
+            if name == "e_t":
+                tasks.append((P_t, kf * e_t, p.Q_t))
+            elif name == "e_g_com":
+                tasks.append((Pc_g, kf * e_g, p.Q_g_com))
+            elif name == "tele":
+                tasks.append((x.J_tool, x.v_tele, p.Q_tele * g.tele_factor))
+            elif name == "e_phi":
+                phi = camera_roll(x.R0_c, x.R_c)
+                tasks.append((Jcc[5:6], np.array([-g.k_phi * phi]), g.phi_weight))
+            elif name == "e_g_area":
+                tasks.append((Pa_g[None, :], np.array([g.k_area * (x.a_g_ref - a_g)]), g.area_weight))
+            elif name == "pdot_t":
+                tasks.append((P_t, np.zeros(2), p.Q_t))
+            elif name == "pdot_g_com":
+                tasks.append((Pc_g, np.zeros(2), p.Q_g_com))
+            elif name == "e_o_com":
+                w = g.occluder_factor * np.array(p.Q_o_com) / kf ** 2
+                tasks.append((np.sqrt(w)[:, None] * Pc_o, np.sqrt(w) * kf * (x.p_o_ref - c_o), 1.0))
+            elif name == "a_o":
+                tasks.append((Pa_o[None, :], np.array([-g.k_area * a_o]), g.occluder_factor * p.Q_o_area / g.k_area ** 2))
+            elif name == "v_cz":
+                tasks.append((Jcc[2:3], np.zeros(1), p.Q_c_z))
+        # ½ q̇ᵀ H q̇ + fᵀ q̇ = ½ Σ w ||A q̇ − b||² (+ const)
+        H = g.posture * np.eye(n)
+        f = -g.posture * g.k_posture * (x.q0 - x.q)
+        for A, b, w in tasks:
+            H += w * A.T @ A
+            f -= w * A.T @ b
+        # inequality rows G q̇ <= h
+        G: list[np.ndarray] = []
+        h: list[float] = []
+        kinds: list[str] = []
+        lo, hi = np.array(g.fov_lower), np.array(g.fov_upper)
+        fov_pts = [("tool", p_t, P_t)] if "fov_tool" in STATE_TASKS[state]["constraints"] else []
+        fov_pts.append(("goal", c_g, Pc_g))
+        for _, pt, Pm in fov_pts:
+            for k in range(2):
+                G.append(-Pm[k]); h.append(g.k_fov * (pt[k] - lo[k])); kinds.append("fov")
+                G.append(Pm[k]); h.append(g.k_fov * (hi[k] - pt[k])); kinds.append("fov")
+        occ_rows: list[EdgeRow] = []
+        if g.occlusion and "occlusion" in STATE_TASKS[state]["constraints"]:
+            z_occ = float(Zo.min())
+            z_t = float((x.p_tool - x.o_c) @ x.R_c[:, 2])
+            if z_occ < z_t:
+                occ_rows += occlusion_rows(p_t, P_t, poly, Ppoly, x.qd, g.t_b, g.noise, g.rate_noise)
+            if z_occ < float(Zg.mean()):
+                occ_rows += occlusion_rows(c_g, Pc_g, poly, Ppoly, x.qd, g.t_b, g.noise, g.rate_noise)
+        for r in occ_rows:
+            G.append(-r.A); h.append(-r.b); kinds.append("occ")
+        lb = np.maximum(-g.qd_max, g.k_limit * (x.q_lower - x.q))
+        ub = np.minimum(g.qd_max, g.k_limit * (x.q_upper - x.q))
+        Gm = np.array(G) if G else None
+        hm = np.array(h) if h else None
+        sol = solve_qp(H, f, Gm, hm, lb=lb, ub=np.maximum(ub, lb), solver=self.solver)
+        status = "ok"
+        if sol is None:
+            # infeasible (e.g. noise put the point on the polygon): hold still, say so
+            sol, status = np.zeros(n), "infeasible"
+        occ_active = fov_active = False
+        min_occ = math.inf
+        if Gm is not None:
+            slack = hm - Gm @ sol
+            scale = 1.0 + np.abs(hm) + np.linalg.norm(Gm, axis=1) * (1.0 + np.linalg.norm(sol))
+            binding = slack <= 1e-6 * scale
+            kinds_a = np.array(kinds)
+            occ_active = bool(np.any(binding & (kinds_a == "occ")))
+            fov_active = bool(np.any(binding & (kinds_a == "fov")))
+            if occ_rows:
+                min_occ = float(min(r.value for r in occ_rows))
+        clear = not segment_crosses_polygon(p_t, c_g, poly)
+        fin = FsmInputs(e_t=float(np.linalg.norm(e_t)), e_g_com=float(np.linalg.norm(e_g)), a_g=float(a_g),
+                        a_o=float(a_o), fov_active=fov_active, occlusion_active=occ_active, path_clear=clear)
+        return ServoOutput(qd=np.asarray(sol, float), status=status, p_t=p_t, p_g=c_g, a_g=float(a_g), p_o=c_o,
+                           a_o=float(a_o), occluder_poly=poly, occlusion_active=occ_active, fov_active=fov_active,
+                           path_clear=clear, min_occlusion_value=min_occ, fsm_inputs=fin)
+
+    def _tool(self, x: ServoInputs) -> tuple[np.ndarray, np.ndarray]:
+        p_t, P_ct, P_tt, _ = tool_point_features(self.cam, x.R_c, x.o_c, x.J_c, x.p_tool, x.J_tool)
+        return p_t, P_ct + P_tt

@@ -1,0 +1,293 @@
+"""Slave station ``dual_arm``: occlusion-free visual-servoed teleoperation (chapter 5).
+
+Two position-controlled pandas on a common base (:mod:`teleop.common.sim.dual_arm`):
+the *camera arm* carries a 640x480 eye-in-hand camera on its ``panda_hand_tcp``, the
+*tool arm* is teleoperated. Each 250 Hz tick one QP over all 14 joint velocities
+(:class:`~teleop.common.vision.servo.VisualServo`) runs the controller of the current
+state of the four-state machine (:class:`~teleop.common.vision.servo_fsm.ServoFsm`).
+Teleoperation (Sec. 5.5): the master's position x_m^d [m] maps to the tool's velocity
+in the camera frame, ``v_t^c = k_v x_m^d`` (``velocity_scale`` k_v [1/s]); it is
+enabled from the first switch out of S_S (in S_S the system places tool and goal
+autonomously, Sec. 5.4.1).
+
+Vision (``camera.mode = "geometric"``): the features are the projections (5.1) of the
+known goal and occluder models and of the tool point (kinematics), every tick, plus
+bounded uniform noise ``camera.noise`` [px]. (The ``render`` mode of the issue, OpenCV
+on MuJoCo's image at 20 Hz with solvePnP, is not built.)
+
+Options (``[slave.options]``): ``camera_base``, ``tool_base`` [m] (3), ``q0`` (14) [rad]
+(camera arm, then tool arm), ``velocity_scale`` [1/s], ``goal`` {center, size},
+``occluder`` {center, size, path = [[t, x, y, z], ...] (piecewise-linear, Fig. 5.9)},
+``camera`` {width, height, focal, noise, mode}, ``occlusion`` (bool, default true: the
+occlusion rows; false shows what they do), ``t_b`` [s], ``feature_noise`` ρ_p [px],
+``rate_noise`` ρ_v [px/s] (5.19), ``occluder_quadrant`` ("auto" | "tl" | "tr" | "bl" |
+"br": where S_O pushes the occluder's centroid), ``goal_radius`` [m] (reached when the
+tool is this close to the goal's top), ``solver``.
+
+Logged: ``/vision`` each tick (state, features, the mj_ray judge of occlusion,
+camera-frame master and tool velocities), read by the summary's ``vision`` block.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from teleop.channel.schemes.base import SlaveReference, SlaveView
+from teleop.common.errors import ConfigError
+from teleop.common.scenario.config import Scenario
+from teleop.common.stations.base import SlaveStation
+from teleop.common.validate import choice, number
+
+__all__ = ["DualArmSlave", "VISION_FIELDS"]
+
+#: q0 of the camera arm (looking down) and of the tool arm
+CAMERA_Q0 = (0.0, -0.785398, 0.0, -2.356194, 0.0, 1.570796, 0.785398)
+TOOL_Q0 = (0.0, 0.3, 0.0, -2.0, 0.0, 2.3, 0.785398)
+
+VISION_FIELDS: dict[str, str] = {
+    "t": "number",
+    "state": "string",           # S_S | S_A | S_C | S_O
+    "p_t": "array",              # tool point feature [px] (measured)
+    "p_g": "array",              # goal centroid [px]
+    "a_g": "number",             # goal area [px^2]
+    "p_o": "array",              # occluder centroid [px]
+    "a_o": "number",             # occluder area [px^2]
+    "occluder": "array",         # occluder silhouette vertices (8, 2) flattened [px], the last repeated
+    "occluder_n": "integer",     # how many of them are distinct
+    "p_t_ref": "array",
+    "p_g_ref": "array",
+    "occlusion_active": "boolean",
+    "fov_active": "boolean",
+    "hidden_tool": "boolean",    # mj_ray: the occluder hides the tool point
+    "hidden_goal": "boolean",    # mj_ray: the occluder hides the goal's top centre
+    "in_fov": "boolean",         # tool point and goal centroid inside the image (true geometry)
+    "v_m_c": "array",            # commanded tool velocity, camera frame [m/s]
+    "v_s_c": "array",            # tool velocity, camera frame [m/s]
+    "goal_distance": "number",   # |tool - goal top| [m]
+    "goal_reached": "boolean",   # goal_distance <= goal_radius
+    "status": "string",          # QP status
+}
+TIMING_FIELDS: dict[str, str] = {"t": "number", "control": "number", "plant": "number"}
+
+
+def _vec(v: Any, n: int, key: str) -> np.ndarray:
+    if not isinstance(v, (list, tuple)) or len(v) != n:
+        raise ConfigError(key, f"needs {n} numbers, got {v!r}")
+    return np.array([number(x, f"{key}[{i}]") for i, x in enumerate(v)])
+
+
+def _table(opts: Mapping[str, Any], name: str, key: str) -> Mapping[str, Any]:
+    t = opts.get(name, {})
+    if not isinstance(t, Mapping):
+        raise ConfigError(f"{key}.{name}", "must be a table")
+    return t
+
+
+def _pad8(poly: np.ndarray) -> np.ndarray:
+    """The silhouette (k <= 8, 2) as 16 numbers, the last vertex repeated (fixed-size log rows)."""
+    out = np.repeat(poly[-1:], 8, axis=0)
+    out[:len(poly)] = poly[:8]
+    return out.ravel()
+
+
+_KNOWN = {"camera_base", "tool_base", "q0", "velocity_scale", "goal", "occluder", "camera", "occlusion", "t_b",
+          "feature_noise", "rate_noise", "occluder_quadrant", "goal_radius", "solver"}
+
+
+class DualArmSlave(SlaveStation):
+    """The chapter-5 slave (module docstring).
+
+    Raises:
+        ConfigError: naming the key (``scenario.dof``, ``slave.options.<key>``, ``slave.rate``).
+    """
+
+    def __init__(self, scenario: Scenario) -> None:
+        if scenario.scenario.dof != 3:
+            raise ConfigError("scenario.dof", f"the dual-arm slave teleoperates a 3-D tool velocity: needs dof = 3, "
+                                              f"got {scenario.scenario.dof}")
+        from teleop.common.sim.dual_arm import Box, DualArmScene
+        from teleop.common.vision.camera import PinholeCamera
+        from teleop.common.vision.servo import ServoGains, VisualServo
+        from teleop.common.vision.servo_fsm import ServoFsm, quadrant_references
+
+        st = scenario.slave
+        key = "slave.options"
+        o = st.options
+        for k in o:
+            if k not in _KNOWN:
+                raise ConfigError(f"{key}.{k}", f"unknown option of a dual_arm slave; known: {', '.join(sorted(_KNOWN))}")
+        self.dof = 3
+        self.dt = dt = st.period_ns * 1e-9
+        cb = _vec(o.get("camera_base", [0.0, -0.35, 0.0]), 3, f"{key}.camera_base")
+        tb = _vec(o.get("tool_base", [0.0, 0.35, 0.0]), 3, f"{key}.tool_base")
+        q0 = _vec(o.get("q0", list(CAMERA_Q0 + TOOL_Q0)), 14, f"{key}.q0")
+        self.k_v = number(o.get("velocity_scale", 1.0), f"{key}.velocity_scale", lo=0.0)
+
+        def box(name: str) -> tuple[Box, Mapping[str, Any]]:
+            t = _table(o, name, key)
+            for k in t:
+                if k not in ("center", "size") + (("path",) if name == "occluder" else ()):
+                    raise ConfigError(f"{key}.{name}.{k}", "unknown key; known: center, size"
+                                      + (", path" if name == "occluder" else ""))
+            if "center" not in t:
+                raise ConfigError(f"{key}.{name}.center", "missing: the object's centre [m]")
+            c = _vec(t["center"], 3, f"{key}.{name}.center")
+            s = _vec(t.get("size", [0.06, 0.06, 0.04]), 3, f"{key}.{name}.size")
+            if np.any(s <= 0):
+                raise ConfigError(f"{key}.{name}.size", "extents must be > 0")
+            return Box(tuple(c), tuple(s)), t
+
+        self.goal, _ = box("goal")
+        self.occluder, occ_t = box("occluder")
+        self.path = None
+        if "path" in occ_t:
+            p = occ_t["path"]
+            if not isinstance(p, (list, tuple)) or not p:
+                raise ConfigError(f"{key}.occluder.path", "must be a list of [t, x, y, z]")
+            rows = [_vec(r, 4, f"{key}.occluder.path[{i}]") for i, r in enumerate(p)]
+            arr = np.array(rows)
+            if np.any(np.diff(arr[:, 0]) <= 0):
+                raise ConfigError(f"{key}.occluder.path", "times must increase")
+            self.path = arr
+        cam_t = _table(o, "camera", key)
+        for k in cam_t:
+            if k not in ("width", "height", "focal", "noise", "mode"):
+                raise ConfigError(f"{key}.camera.{k}", "unknown camera key; known: focal, height, mode, noise, width")
+        w = int(number(cam_t.get("width", 640), f"{key}.camera.width", lo=16))
+        h = int(number(cam_t.get("height", 480), f"{key}.camera.height", lo=16))
+        f = number(cam_t.get("focal", 500.0), f"{key}.camera.focal", lo=1.0)
+        self.noise = number(cam_t.get("noise", 0.0), f"{key}.camera.noise", lo=0.0)
+        mode = choice(cam_t.get("mode", "geometric"), f"{key}.camera.mode", ("geometric",))
+        self.cam = PinholeCamera(w, h, f, f, w / 2.0, h / 2.0)
+        occlusion = o.get("occlusion", True)
+        if not isinstance(occlusion, bool):
+            raise ConfigError(f"{key}.occlusion", f"must be true or false, got {occlusion!r}")
+        gains = ServoGains(t_b=number(o.get("t_b", 0.3), f"{key}.t_b", lo=0.0, lo_open=True),
+                           noise=number(o.get("feature_noise", 2.0), f"{key}.feature_noise", lo=0.0),
+                           rate_noise=number(o.get("rate_noise", 20.0), f"{key}.rate_noise", lo=0.0),
+                           occlusion=occlusion, fov_upper=(w - 32.0, h - 24.0))
+        self.quadrant = choice(o.get("occluder_quadrant", "auto"), f"{key}.occluder_quadrant",
+                               ("auto", "tl", "tr", "bl", "br"))
+        self.goal_radius = number(o.get("goal_radius", 0.04), f"{key}.goal_radius", lo=0.0, lo_open=True)
+        solver = o.get("solver", "piqp")
+        self.scene = DualArmScene(cb, tb, self.goal, self.occluder, q0, dt, st.substep,
+                                  fovy_deg=float(np.degrees(2 * np.arctan(h / (2 * f)))))
+        if np.any(q0 < self.scene.lower) or np.any(q0 > self.scene.upper):
+            raise ConfigError(f"{key}.q0", "outside the joint range")
+        self.servo = VisualServo(self.cam, 14, gains=gains, solver=solver)
+        self.fsm = ServoFsm()
+        self.q0 = q0
+        self.rng = np.random.default_rng(scenario.scenario.seed * 31 + 7)
+        k = self.scene.kinematics(q0, np.zeros(14))
+        self.R0 = k["R_c"]
+        P = (k["p_tool"] - k["o_c"]) @ k["R_c"]
+        self.p_t_ref, self.p_g_ref = quadrant_references(self.cam.project(P)[0], w, h)
+        self.tool0 = k["p_tool"].copy()
+        self.qd = np.zeros(14)
+        self.t = 0.0
+        self.v_m_c = np.zeros(3)
+        self.extra_topics = {"/vision": VISION_FIELDS, "/loop/dual_arm": TIMING_FIELDS}
+        self._records: list[tuple[str, Mapping[str, Any]]] = []
+        self._last = None
+        self._measure()
+        del mode
+
+    def __repr__(self) -> str:
+        return (f"DualArmSlave(2 pandas, {self.cam.width}x{self.cam.height} px, k_v={self.k_v:g} 1/s, "
+                f"occlusion={'on' if self.servo.g.occlusion else 'off'})")
+
+    # ---------------------------------------------------------------- helpers
+    def _occluder_at(self, t: float) -> np.ndarray:
+        if self.path is None:
+            return np.asarray(self.occluder.center, float)
+        P = self.path
+        return np.array([np.interp(t, P[:, 0], P[:, i]) for i in (1, 2, 3)])
+
+    def _o_ref(self) -> np.ndarray:
+        w, h = self.cam.width, self.cam.height
+        lo, hi = np.array([32.0 + 80.0, 24.0 + 60.0]), np.array([w - 32.0 - 80.0, h - 24.0 - 60.0])
+        corners = {"tl": np.array([lo[0], lo[1]]), "tr": np.array([hi[0], lo[1]]),
+                   "bl": np.array([lo[0], hi[1]]), "br": np.array([hi[0], hi[1]])}
+        if self.quadrant != "auto":
+            return corners[self.quadrant]
+        # the two quadrants free of the tool's and the goal's references; the nearer one
+        used = {("r" if p[0] > w / 2 else "l", "b" if p[1] > h / 2 else "t") for p in (self.p_t_ref, self.p_g_ref)}
+        free = [c for n, c in corners.items() if (n[1], n[0]) not in used]
+        p_o = self._last.p_o if self._last is not None else np.array([w / 2, h / 2])
+        return min(free, key=lambda c: float(np.linalg.norm(c - p_o)))
+
+    # ------------------------------------------------------------------ station
+    def view(self) -> SlaveView:
+        k = self._kin
+        return SlaveView(k["p_tool"] - self.tool0, k["J_tool"] @ self.scene.v, np.zeros(3))
+
+    def step(self, t: float, dt: float, ref: SlaveReference, extra_damping: float) -> None:
+        from teleop.common.vision.servo import ServoInputs
+
+        c0 = time.perf_counter()
+        self.scene.move_occluder(self._occluder_at(t))
+        k = self.scene.kinematics(self.scene.q_ref, self.qd)
+        tele = self.fsm.state != "S_S"
+        self.v_m_c = self.k_v * np.asarray(ref.x_md, float) if tele else np.zeros(3)
+        v_tele = k["R_c"] @ self.v_m_c
+        noise = None
+        if self.noise > 0:
+            noise = self.rng.uniform(-self.noise, self.noise, (1 + 8 + 8, 2))
+        x = ServoInputs(R_c=k["R_c"], o_c=k["o_c"], J_c=k["J_c"], p_tool=k["p_tool"], J_tool=k["J_tool"],
+                        goal=self.goal.vertices(), occluder=self.occluder.vertices(self.scene.occluder_center),
+                        q=self.scene.q_ref, qd=self.qd, q_lower=self.scene.lower, q_upper=self.scene.upper,
+                        q0=self.q0, v_tele=v_tele, R0_c=self.R0, p_t_ref=self.p_t_ref, p_g_ref=self.p_g_ref,
+                        p_o_ref=self._o_ref(), noise_px=noise)
+        out = self.servo.step(self.fsm.state, x)
+        self._last = out
+        self.fsm.step(t, out.fsm_inputs)
+        c1 = time.perf_counter()
+        self.qd = out.qd
+        self.scene.step(out.qd)
+        self.t = t + dt
+        self._measure()
+        self._timing = {"t": t, "control": c1 - c0, "plant": time.perf_counter() - c1}
+
+    def _measure(self) -> None:
+        sc = self.scene
+        k = sc.kinematics(sc.q, sc.v)
+        self._kin = k
+        out = self._last
+        goal_top = self.goal.top()
+        P = (np.array([k["p_tool"], self.goal.vertices().mean(axis=0)]) - k["o_c"]) @ k["R_c"]
+        pix = self.cam.project(P)
+        in_fov = bool(np.all(P[:, 2] > 0) and np.all(pix >= 0) and np.all(pix[:, 0] <= self.cam.width)
+                      and np.all(pix[:, 1] <= self.cam.height))
+        v_s = k["R_c"].T @ (k["J_tool"] @ sc.v)
+        z2 = np.zeros(2)
+        self._records = [("/vision", {
+            "t": self.t, "state": self.fsm.state,
+            "p_t": z2 if out is None else out.p_t, "p_g": z2 if out is None else out.p_g,
+            "a_g": 0.0 if out is None else out.a_g, "p_o": z2 if out is None else out.p_o,
+            "a_o": 0.0 if out is None else out.a_o,
+            "occluder": np.zeros(16) if out is None else _pad8(out.occluder_poly),
+            "occluder_n": 0 if out is None else len(out.occluder_poly),
+            "p_t_ref": self.p_t_ref, "p_g_ref": self.p_g_ref,
+            "occlusion_active": bool(out is not None and out.occlusion_active),
+            "fov_active": bool(out is not None and out.fov_active),
+            "hidden_tool": sc.hidden(k["o_c"], k["p_tool"]), "hidden_goal": sc.hidden(k["o_c"], goal_top),
+            "in_fov": in_fov, "v_m_c": self.v_m_c.copy(), "v_s_c": v_s,
+            "goal_distance": float(np.linalg.norm(k["p_tool"] - goal_top)),
+            "goal_reached": bool(np.linalg.norm(k["p_tool"] - goal_top) <= self.goal_radius),
+            "status": "init" if out is None else out.status})]
+
+    def record(self) -> dict[str, Any]:
+        k = self._kin
+        return {"t": self.t, "x_s": (k["p_tool"] - self.tool0).tolist(),
+                "v_s": (k["J_tool"] @ self.scene.v).tolist(), "F_e": [0.0, 0.0, 0.0],
+                "x_ref": (k["p_tool"] - self.tool0).tolist(), "contact": False}
+
+    def extra_records(self) -> list[tuple[str, Mapping[str, Any]]]:
+        recs = list(self._records)
+        if hasattr(self, "_timing"):
+            recs.append(("/loop/dual_arm", self._timing))
+        return recs

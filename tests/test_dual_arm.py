@@ -1,0 +1,68 @@
+"""The chapter-5 dual-arm slave in lockstep: the occlusion rows keep the tool and the goal
+visible (judged by mj_ray in the MuJoCo scene); without them the tool gets hidden."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from teleop.common.errors import ConfigError
+from teleop.common.runtime.scenario import load_scenario
+from teleop.runner import run_inprocess
+from teleop.summary import vision_summary
+
+SCEN = Path(__file__).resolve().parents[1] / "deploy" / "scenarios" / "sec5_5_occlusion.toml"
+#: long enough for the operator to bring the tool behind the occluder (hidden at ~5.2 s
+#: without the constraint)
+DURATION = "6.5"
+
+
+def _run(extra):
+    sc = load_scenario(SCEN, ["scenario.clock=lockstep", f"scenario.duration={DURATION}", *extra])
+    run = run_inprocess(sc)
+    rec = run.slave.recorder
+    cols = {k: rec.columns(k) for k in rec._rows}
+    return vision_summary(cols)["vision"], cols
+
+
+@pytest.fixture(scope="module")
+def runs():
+    return {"on": _run([]), "off": _run(["slave.options.occlusion=false"])}
+
+
+def test_occlusion_rows_keep_tool_and_goal_visible(runs):
+    v, cols = runs["on"]
+    assert v["occluded_frames"] == 0
+    assert v["fov_violations"] == 0
+    # setup, approach, then the occlusion state when a row binds
+    assert v["states_visited"][:3] == ["S_S", "S_A", "S_O"]
+    assert [tr[1:] for tr in v["transitions"][:2]] == [["S_S", "S_A"], ["S_A", "S_O"]]
+    assert cols["/vision"]["occlusion_active"].any()
+
+
+def test_without_the_occlusion_rows_the_tool_gets_hidden(runs):
+    v, cols = runs["off"]
+    assert v["occluded_frames"] > 50
+    assert "S_O" not in v["states_visited"]
+    # the two runs share the path up to the first binding occlusion row
+    on = runs["on"][1]["/vision"]
+    t_first = on["t"][on["occlusion_active"].argmax()]
+    same = cols["/vision"]["t"] < t_first - 0.01
+    # (inactive rows move the interior-point solution by solver tolerance only)
+    assert abs(cols["/vision"]["p_t"][same] - on["p_t"][same]).max() < 0.05
+
+
+@pytest.mark.parametrize("override, key", [
+    ("slave.options.bogus=1", "slave.options.bogus"),
+    ("slave.options.q0=[0,0,0]", "slave.options.q0"),
+    ("slave.options.occluder.size=[0.1,0,0.1]", "slave.options.occluder.size"),
+    ("slave.options.camera.mode=\"render\"", "slave.options.camera.mode"),
+    ("slave.options.occlusion=3", "slave.options.occlusion"),
+])
+def test_bad_options_name_their_key(override, key):
+    from teleop.slave.dual_arm import DualArmSlave
+
+    with pytest.raises(ConfigError) as e:
+        DualArmSlave(load_scenario(SCEN, [override]))
+    assert e.value.key == key
