@@ -183,6 +183,12 @@ def run(args: argparse.Namespace) -> int:
           f"contact losses {na(m['contact_losses'], 'd')}, hold fidelity {na(m['fidelity_hold'], '.3f')}, "
           f"stable {'n/a (the run ends before the hold does)' if m['stable'] is None else m['stable']}")
     print(f"  free-motion tracking error (RMS): {na(m['free_motion_tracking_rms'], '.2f', 1e3)} mm")
+    if "vision" in s:
+        v = s["vision"]
+        print(f"  vision: occluded frames {v['occluded_frames']} (mj_ray), FoV violations {v['fov_violations']}, "
+              f"states {' -> '.join(v['states_visited'])}, goal reached {v['goal_reached']}"
+              + ("" if v["time_to_goal_s"] is None else f" at {v['time_to_goal_s']:.2f} s")
+              + f", velocity tracking RMS {v['tracking_rms'] * 1e3:.1f} mm/s")
     statuses = _arm_statuses(out)
     if statuses:
         print("  MPSMC tick statuses: " + "; ".join(f"{role} {c}" for role, c in statuses.items()))

@@ -13,13 +13,14 @@ from teleop.runner import run_inprocess
 from teleop.summary import vision_summary
 
 SCEN = Path(__file__).resolve().parents[1] / "deploy" / "scenarios" / "sec5_5_occlusion.toml"
+MOVING = SCEN.with_name("sec5_5_moving_occluder.toml")
 #: long enough for the operator to bring the tool behind the occluder (hidden at ~5.2 s
 #: without the constraint)
-DURATION = "6.5"
+DURATION = "6.0"
 
 
-def _run(extra):
-    sc = load_scenario(SCEN, ["scenario.clock=lockstep", f"scenario.duration={DURATION}", *extra])
+def _run(extra, path=SCEN, duration=DURATION):
+    sc = load_scenario(path, ["scenario.clock=lockstep", f"scenario.duration={duration}", *extra])
     run = run_inprocess(sc)
     rec = run.slave.recorder
     cols = {k: rec.columns(k) for k in rec._rows}
@@ -51,6 +52,17 @@ def test_without_the_occlusion_rows_the_tool_gets_hidden(runs):
     same = cols["/vision"]["t"] < t_first - 0.01
     # (inactive rows move the interior-point solution by solver tolerance only)
     assert abs(cols["/vision"]["p_t"][same] - on["p_t"][same]).max() < 0.05
+
+
+def test_moving_occluder_is_pushed_away_from_the_tool():
+    """Fig. 5.9: the occluder slides into the tool's line of sight (3.2-5.2 s, unknown to
+    the controller); the robust rows (rate_noise) and S_O keep the tool in view."""
+    on, cols = _run([], MOVING, "5.0")
+    off, _ = _run(["slave.options.occlusion=false"], MOVING, "5.0")
+    assert off["occluded_frames"] > 50          # the motion would hide the tool ...
+    assert on["occluded_frames"] == 0           # ... the camera moves it away instead
+    assert on["fov_violations"] == 0
+    assert on["states_visited"][:3] == ["S_S", "S_A", "S_O"]
 
 
 @pytest.mark.parametrize("override, key", [

@@ -16,7 +16,7 @@ def _x(**kw):
 
 
 def test_nominal_reach_visits_setup_approach_occlusion_conclusion():
-    fsm = ServoFsm()
+    fsm = ServoFsm(FsmParams(exit_dwell=0.0))
     seq = [
         _x(),                                             # regulating: stays in S_S
         _x(e_t=4.0, e_g_com=6.0),                         # goal not yet there
@@ -39,7 +39,7 @@ def test_nominal_reach_visits_setup_approach_occlusion_conclusion():
 
 
 def test_occlusion_exits_to_conclusion_with_a_large_goal_and_abort_returns_to_setup():
-    fsm = ServoFsm(state="S_C")
+    fsm = ServoFsm(FsmParams(exit_dwell=0.0), state="S_C")
     assert fsm.step(0.0, _x(a_g=15000.0, occlusion_active=True)) == "S_O"
     # the constraint still binds: stay
     assert fsm.step(0.1, _x(a_g=15000.0, occlusion_active=True)) == "S_O"
@@ -70,3 +70,13 @@ def test_quadrant_references_follow_the_tool():
     np.testing.assert_allclose(g, [208.0, 156.0])
     # goal in the opposite quadrant
     assert (t[0] > 320) != (g[0] > 320) and (t[1] > 240) != (g[1] > 240)
+
+
+def test_occlusion_exit_waits_for_the_dwell():
+    fsm = ServoFsm(FsmParams(exit_dwell=0.2), state="S_A")
+    assert fsm.step(0.0, _x(occlusion_active=True)) == "S_O"
+    assert fsm.step(0.1, _x()) == "S_O"                          # clear since 0.1
+    assert fsm.step(0.2, _x(occlusion_active=True)) == "S_O"     # binds again: restart
+    assert fsm.step(0.3, _x()) == "S_O"
+    assert fsm.step(0.45, _x()) == "S_O"
+    assert fsm.step(0.5, _x()) == "S_A"                          # clear for 0.2 s

@@ -8,7 +8,8 @@ States: ``S_S`` setup (5.31), ``S_A`` approach (5.33), ``S_C`` conclusion (5.35)
 * S_C → S_S (5.36): a FoV constraint is active;
 * S_A → S_O, S_C → S_O (5.37): an occlusion constraint is active;
 * S_O → S_A / S_C (5.39): a straight image path from p_t to p_g exists, a_o < a_o,thr,
-  no occlusion constraint is active, and a_g < a_g,thr (→ S_A) or >= (→ S_C) (the
+  no occlusion constraint is active (all for ``exit_dwell`` s, see :class:`FsmParams`),
+  and a_g < a_g,thr (→ S_A) or >= (→ S_C) (the
   printed (5.39) is cut after its S_A branch; the S_C branch is its complement in a_g,
   as the text before it says "depending on the goal area").
 
@@ -58,6 +59,10 @@ class FsmParams:
     a_g_thr: float = 14025.0                  # px²
     a_o_thr: float = 62500.0                  # px²
     a_g_ref: float = 16500.0                  # px² (Sec. 5.5)
+    #: S_O is left only after (5.39) has held this long [s]. Not in the thesis: at 250 Hz
+    #: the row that bound in S_A may not bind under S_O's cost, and without a dwell the
+    #: machine chatters S_A <-> S_O every tick.
+    exit_dwell: float = 0.2
 
 
 @dataclass(frozen=True)
@@ -82,8 +87,9 @@ class ServoFsm:
     #: (t, from, to) of every switch
     transitions: list[tuple[float, str, str]] = field(default_factory=list)
     visited: list[str] = field(default_factory=lambda: ["S_S"])
+    _clear_since: float | None = None
 
-    def next_state(self, x: FsmInputs) -> str:
+    def next_state(self, x: FsmInputs, t: float = 0.0) -> str:
         """The state after this tick's inputs (5.32), (5.34), (5.36), (5.37), (5.39)."""
         p, s = self.params, self.state
         if s == "S_S":
@@ -96,12 +102,18 @@ class ServoFsm:
             return "S_S" if x.fov_active else s
         # S_O
         if x.path_clear and x.a_o < p.a_o_thr and not x.occlusion_active:
-            return "S_A" if x.a_g < p.a_g_thr else "S_C"
+            if self._clear_since is None:
+                self._clear_since = t
+            if t - self._clear_since >= p.exit_dwell - 1e-9:
+                return "S_A" if x.a_g < p.a_g_thr else "S_C"
+        else:
+            self._clear_since = None
         return s
 
     def step(self, t: float, x: FsmInputs) -> str:
-        new = self.next_state(x)
+        new = self.next_state(x, t)
         if new != self.state:
+            self._clear_since = None
             self.transitions.append((float(t), self.state, new))
             self.state = new
             if self.visited[-1] != new:
