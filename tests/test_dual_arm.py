@@ -29,17 +29,21 @@ def _run(extra, path=SCEN, duration=DURATION):
 
 @pytest.fixture(scope="module")
 def runs():
-    return {"on": _run([]), "off": _run(["slave.options.occlusion=false"])}
+    # the nominal reach in full (18 s); without the rows only until the tool is hidden
+    return {"on": _run([], duration="18.0"), "off": _run(["slave.options.occlusion=false"])}
 
 
-def test_occlusion_rows_keep_tool_and_goal_visible(runs):
+def test_nominal_reach_is_occlusion_free_and_reaches_the_goal(runs):
     v, cols = runs["on"]
     assert v["occluded_frames"] == 0
     assert v["fov_violations"] == 0
-    # setup, approach, then the occlusion state when a row binds
-    assert v["states_visited"][:3] == ["S_S", "S_A", "S_O"]
-    assert [tr[1:] for tr in v["transitions"][:2]] == [["S_S", "S_A"], ["S_A", "S_O"]]
+    # setup, approach, the occlusion state when a row binds, back to approach, conclusion
+    assert v["states_visited"] == ["S_S", "S_A", "S_O", "S_A", "S_C"]
     assert cols["/vision"]["occlusion_active"].any()
+    assert v["goal_reached"] and v["time_to_goal_s"] > v["transitions"][-1][0]
+    assert v["min_goal_distance_m"] < 0.02
+    # the camera zoomed in: the goal's area reached the S_C threshold of Table 5.1
+    assert cols["/vision"]["a_g"].max() >= 14025.0
 
 
 def test_without_the_occlusion_rows_the_tool_gets_hidden(runs):
@@ -50,8 +54,10 @@ def test_without_the_occlusion_rows_the_tool_gets_hidden(runs):
     on = runs["on"][1]["/vision"]
     t_first = on["t"][on["occlusion_active"].argmax()]
     same = cols["/vision"]["t"] < t_first - 0.01
+    assert same.sum() > 500
     # (inactive rows move the interior-point solution by solver tolerance only)
-    assert abs(cols["/vision"]["p_t"][same] - on["p_t"][same]).max() < 0.05
+    n = int(same.sum())
+    assert abs(cols["/vision"]["p_t"][:n] - on["p_t"][:n]).max() < 0.05
 
 
 def test_moving_occluder_is_pushed_away_from_the_tool():

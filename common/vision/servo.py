@@ -61,8 +61,9 @@ class ServoGains:
     #: Q_t,tele multiplier: at velocity level S_O's eight image tasks outnumber the camera's
     #: six d.o.f. and, at Table 5.1's weight, would slow the tool (the thesis keeps tracking)
     tele_factor: float = 10.0
-    #: Q_o,com and Q_o,area multiplier (on the value-to-rate conversion Q / k²)
-    occluder_factor: float = 1.0
+    #: Q_o,com and Q_o,area multiplier (on the value-to-rate conversion Q / k²): at Table
+    #: 5.1's weight the occluder's push loses to keeping p_t, p_g still and S_O never ends
+    occluder_factor: float = 20.0
 
 
 @dataclass
