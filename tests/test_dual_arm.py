@@ -63,12 +63,14 @@ def test_without_the_occlusion_rows_the_tool_gets_hidden(runs):
 def test_moving_occluder_is_pushed_away_from_the_tool():
     """Fig. 5.9: the occluder slides into the tool's line of sight (3.2-5.2 s, unknown to
     the controller); the robust rows (rate_noise) and S_O keep the tool in view."""
-    on, cols = _run([], MOVING, "5.0")
+    on, cols = _run([], MOVING, "15.0")
     off, _ = _run(["slave.options.occlusion=false"], MOVING, "5.0")
     assert off["occluded_frames"] > 50          # the motion would hide the tool ...
     assert on["occluded_frames"] == 0           # ... the camera moves it away instead
     assert on["fov_violations"] == 0
     assert on["states_visited"][:3] == ["S_S", "S_A", "S_O"]
+    # ... and the reach resumes as in the nominal run
+    assert on["states_visited"][-1] == "S_C" and on["goal_reached"]
 
 
 @pytest.mark.parametrize("override, key", [
