@@ -355,8 +355,11 @@ def _plot(paths: Sequence[str | Path], out: str | Path | None = None, *, axis: i
           tmin: float | None = None, tmax: float | None = None, dpi: int = 120, joint: int = 3) -> list[Path]:
     """:func:`plot_logs`, returning every file written: the figure, and for a ``position``
     slave with fixtures (chapter 2) ``<stem>_fixtures.png`` with Figs. 2.4-2.6
-    (:mod:`teleop.plot_fixtures`)."""
+    (:mod:`teleop.plot_fixtures`); for a ``dual_arm`` slave (chapter 5)
+    ``<stem>_vision.png`` (Fig. 5.8) and the camera view as ``<stem>_frames/*.png`` and
+    ``camera.gif`` there (Figs. 5.6-5.7, :mod:`teleop.plot_vision`)."""
     from teleop.plot_fixtures import build_fixture_figure, has_fixtures
+    from teleop.plot_vision import build_vision_figure, has_vision, write_camera_frames
 
     if not paths:
         raise PlotError("", "no log given")
@@ -375,6 +378,15 @@ def _plot(paths: Sequence[str | Path], out: str | Path | None = None, *, axis: i
             fig2.axes[-1].set_xlim(tmin, tmax)
         fig2.savefig(extra, dpi=dpi)
         written.append(extra)
+    vis = next((log for log in logs if log.role == "slave" and has_vision(log)), None)
+    if vis is not None:
+        extra = target.with_name(f"{target.stem}_vision{target.suffix}")
+        fig3 = build_vision_figure(vis)
+        if tmin is not None or tmax is not None:
+            fig3.axes[-1].set_xlim(tmin, tmax)
+        fig3.savefig(extra, dpi=dpi)
+        written.append(extra)
+        written += write_camera_frames(vis, target.with_name(f"{target.stem}_frames"))
     return written
 
 

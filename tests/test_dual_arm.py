@@ -5,6 +5,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+
 import pytest
 
 from teleop.common.errors import ConfigError
@@ -86,3 +88,27 @@ def test_bad_options_name_their_key(override, key):
     with pytest.raises(ConfigError) as e:
         DualArmSlave(load_scenario(SCEN, [override]))
     assert e.value.key == key
+
+
+def test_plot_writes_fig_5_8_and_camera_frames(tmp_path):
+    from PIL import Image
+
+    from teleop.plot import _plot
+
+    sc = load_scenario(SCEN, ["scenario.clock=lockstep", "scenario.duration=2.0"])
+    run_inprocess(sc, log_dir=tmp_path)
+    written = _plot([tmp_path / "master.mcap", tmp_path / "slave.mcap"], tmp_path / "plot.png")
+    names = {p.name for p in written}
+    assert {"plot.png", "plot_vision.png", "camera.gif"} <= names
+    frames = sorted((tmp_path / "plot_frames").glob("frame_*.png"))
+    assert len(frames) == 8                                # every 0.25 s, 0 ... 1.75 s
+    img = Image.open(frames[7])
+    assert img.size == (640, 480)
+    # the tool point (in view from ~1.4 s) is drawn in blue where the log says it is
+    from teleop.common.runtime.mcaplog import read_arrays
+
+    v = read_arrays(tmp_path / "slave.mcap")["/vision"]
+    x, y = np.round(v["p_t"][int(np.searchsorted(v["t"], 1.75))]).astype(int)
+    assert 0 <= x < 640 and 0 <= y < 480
+    r, g, b = img.getpixel((int(x), int(y)))
+    assert b > 150 and r < 100
