@@ -174,3 +174,30 @@ def test_straight_path_test_against_the_polygon():
     assert not segment_crosses_polygon(np.array([-3.0, 1.5]), np.array([3.0, 1.2]), sq)
     assert not segment_crosses_polygon(np.array([-3.0, 0.0]), np.array([-1.5, 0.0]), sq)
     assert segment_crosses_polygon(np.array([-3.0, 0.0]), np.array([0.0, 0.0]), sq[::-1])
+
+
+def test_all_edges_at_once_equal_the_edge_rows():
+    from teleop.common.vision.occlusion import edge_row
+
+    rng = np.random.default_rng(5)
+    for _ in range(10):
+        m, n = 6, 9
+        poly = rng.uniform(100, 400, (m, 2))
+        P = rng.normal(size=(m, 2, n))
+        p_t, P_t, qd = rng.uniform(0, 500, 2), rng.normal(size=(2, n)), rng.normal(size=n) * 20
+        drift = rng.normal(size=(m, 2))
+        rows = occlusion_rows(p_t, P_t, poly, P, qd, 0.3, 2.0, 20.0, drift_t=np.ones(2), drift_poly=drift)
+        ref = []
+        for i in range(m):
+            j = (i + 1) % m
+            args = (p_t, P_t, poly[i], P[i], poly[j], P[j], qd, 0.3, 2.0, 20.0, np.ones(2), drift[i], drift[j])
+            r = edge_row(*args)
+            ref.append(r)
+            d = poly[j] - poly[i]
+            s0 = float(np.clip((p_t - poly[i]) @ d / (d @ d), 0, 1))
+            if abs(s0 - r.s) > 1e-6:
+                ref.append(edge_row(*args, s_fixed=s0))
+        assert len(rows) == len(ref)
+        for a, b in zip(rows, ref):
+            assert a.s == pytest.approx(b.s, abs=1e-12) and a.b == pytest.approx(b.b, rel=1e-9, abs=1e-6)
+            np.testing.assert_allclose(a.A, b.A, rtol=1e-9, atol=1e-9)

@@ -79,7 +79,6 @@ def polygon_moments(p: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, np.nd
         (2, m, 2) = ∂c/∂p_i.
     """
     p = np.asarray(p, float)
-    m = len(p)
     q = np.roll(p, -1, axis=0)                      # p_{i+1}
     cr = p[:, 0] * q[:, 1] - q[:, 0] * p[:, 1]
     A2 = cr.sum()                                   # 2 a (signed)
@@ -96,10 +95,8 @@ def polygon_moments(p: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, np.nd
     # S = Σ_j (p_j + p_{j+1}) cr_j: ∂S/∂p_i = (cr_i + cr_{i−1}) I + (p_i + p_{i+1}) ⊗ dcr_self
     #                                            + (p_{i−1} + p_i) ⊗ dcr_prev
     crp = np.roll(cr, 1)
-    dS = np.zeros((2, m, 2))
-    for i in range(m):
-        dS[:, i, :] = (cr[i] + crp[i]) * np.eye(2) + np.outer(p[i] + q[i], dcr_self[i]) \
-            + np.outer(r[i] + p[i], dcr_prev[i])
+    dS = (np.einsum("ij,ik->jik", p + q, dcr_self) + np.einsum("ij,ik->jik", r + p, dcr_prev)
+          + (cr + crp)[None, :, None] * np.eye(2)[:, None, :])
     dc = (dS - S[:, None, None] * dA2[None, :, :] / A2) / (3.0 * A2) if A2 != 0 else np.zeros((2, m, 2))
     return a, c, da, dc
 

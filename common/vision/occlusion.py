@@ -113,21 +113,59 @@ def occlusion_rows(p_t: np.ndarray, P_t: np.ndarray, poly: np.ndarray, P_poly: n
     at the edge point closest to p_t. Both are instances of the "for all s" of (5.8),
     so the second only adds a valid row; it does not depend on q̇, which keeps the row
     set from chattering when q̇ (hence s̄) jumps between ticks of a discrete controller.
+    All edges at once (the same arithmetic as :func:`edge_row`, which is its reference).
     """
+    poly = np.asarray(poly, float)
     m = len(poly)
-    rows = []
+    a, b = poly, np.roll(poly, -1, axis=0)
+    Pa, Pb = P_poly, np.roll(P_poly, -1, axis=0)
+    dt_ = np.zeros(2) if drift_t is None else np.asarray(drift_t, float)
+    if drift_poly is None:
+        da_ = db_ = np.zeros((m, 2))
+    else:
+        da_ = np.asarray(drift_poly, float)
+        db_ = np.roll(da_, -1, axis=0)
+    e_a = a - p_t
+    d = b - a
+    de_P = Pa - P_t[None]
+    dd_P = Pb - Pa
+    ed_a = de_P @ qdot + da_ - dt_
+    dd = dd_P @ qdot + db_ - da_
+    dd2 = np.einsum("ij,ij->i", d, d)
+    safe = np.where(dd2 > 0, dd2, 1.0)
+    s0 = np.where(dd2 > 0, np.clip(-np.einsum("ij,ij->i", e_a, d) / safe, 0.0, 1.0), 0.0)
+    e0 = e_a + s0[:, None] * d
+    n0 = np.linalg.norm(e0, axis=1)
+    u = np.where(n0[:, None] > 1e-12, e0 / np.where(n0 > 1e-12, n0, 1.0)[:, None], 0.0)
+    dp, dv = -noise * u, -rate_noise * u
+    et = e_a + dp
+    c2 = dd2 + t_b * np.einsum("ij,ij->i", d, dd)
+    c1 = 2.0 * np.einsum("ij,ij->i", et, d) + t_b * (np.einsum("ij,ij->i", et, dd)
+                                                     + np.einsum("ij,ij->i", d, ed_a + dv))
+    c0 = np.einsum("ij,ij->i", et, et) + t_b * np.einsum("ij,ij->i", et, ed_a + dv)
+    vert = np.where(c2 > 1e-12, -c1 / np.where(c2 > 1e-12, 2.0 * c2, 1.0), -1.0)
+    inside = (c2 > 1e-12) & (vert > 0.0) & (vert < 1.0)
+    cand = np.stack([np.zeros(m), np.ones(m), np.where(inside, vert, 0.0)], axis=1)
+    val = c2[:, None] * cand ** 2 + c1[:, None] * cand + c0[:, None]
+    val[:, 2] = np.where(inside, val[:, 2], np.inf)
+    sbar = cand[np.arange(m), np.argmin(val, axis=1)]
+
+    def rows(sv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        es = et + sv[:, None] * d
+        A = t_b * np.einsum("ik,ikn->in", es, de_P + sv[:, None, None] * dd_P)
+        extra = (da_ - dt_) + sv[:, None] * (db_ - da_) + dv
+        bb = -(np.einsum("ij,ij->i", es, es) + t_b * np.einsum("ij,ij->i", es, extra))
+        return A, bb
+
+    A1, b1 = rows(sbar)
+    A2, b2 = rows(s0)
+    f1, f2 = A1 @ qdot - b1, A2 @ qdot - b2
+    out: list[EdgeRow] = []
     for i in range(m):
-        j = (i + 1) % m
-        args = (p_t, P_t, poly[i], P_poly[i], poly[j], P_poly[j], qdot, t_b, noise, rate_noise, drift_t,
-                None if drift_poly is None else drift_poly[i], None if drift_poly is None else drift_poly[j])
-        r = edge_row(*args)
-        rows.append(r)
-        d = poly[j] - poly[i]
-        dd2 = float(d @ d)
-        s0 = 0.0 if dd2 <= 0 else float(np.clip((p_t - poly[i]) @ d / dd2, 0.0, 1.0))
-        if abs(s0 - r.s) > 1e-6:
-            rows.append(edge_row(*args, s_fixed=s0))
-    return rows
+        out.append(EdgeRow(A=A1[i], b=float(b1[i]), s=float(sbar[i]), value=float(f1[i])))
+        if abs(s0[i] - sbar[i]) > 1e-6:
+            out.append(EdgeRow(A=A2[i], b=float(b2[i]), s=float(s0[i]), value=float(f2[i])))
+    return out
 
 
 def gronwall_row(A: np.ndarray, b: float, qdot: np.ndarray, drift: float, delta: float) -> tuple[np.ndarray, float]:
