@@ -15,7 +15,8 @@ known goal and occluder models and of the tool point (kinematics), every tick, p
 bounded uniform noise ``camera.noise`` [px]. (The ``render`` mode of the issue, OpenCV
 on MuJoCo's image at 20 Hz with solvePnP, is not built.)
 
-Options (``[slave.options]``): ``camera_base``, ``tool_base`` [m] (3), ``q0`` (14) [rad]
+Options (``[slave.options]``): ``camera_roll`` [deg] (the camera's mounting about its
+optical axis: 90 = sideways, Fig. 5.11; 180 = upside down, Fig. 5.12), ``camera_base``, ``tool_base`` [m] (3), ``q0`` (14) [rad]
 (camera arm, then tool arm), ``velocity_scale`` [1/s], ``goal`` {center, size},
 ``occluder`` {center, size, path = [[t, x, y, z], ...] (piecewise-linear, Fig. 5.9)},
 ``camera`` {width, height, focal, noise, mode}, ``occlusion`` (bool, default true: the
@@ -94,7 +95,7 @@ def _pad8(poly: np.ndarray) -> np.ndarray:
     return out.ravel()
 
 
-_KNOWN = {"camera_base", "tool_base", "q0", "velocity_scale", "goal", "occluder", "camera", "occlusion", "t_b",
+_KNOWN = {"camera_roll", "camera_base", "tool_base", "q0", "velocity_scale", "goal", "occluder", "camera", "occlusion", "t_b",
           "feature_noise", "rate_noise", "occluder_quadrant", "goal_radius", "solver"}
 
 
@@ -174,8 +175,10 @@ class DualArmSlave(SlaveStation):
                                ("auto", "tl", "tr", "bl", "br"))
         self.goal_radius = number(o.get("goal_radius", 0.04), f"{key}.goal_radius", lo=0.0, lo_open=True)
         solver = o.get("solver", "piqp")
+        roll = number(o.get("camera_roll", 0.0), f"{key}.camera_roll", lo=-180.0, hi=180.0)
         self.scene = DualArmScene(cb, tb, self.goal, self.occluder, q0, dt, st.substep,
-                                  fovy_deg=float(np.degrees(2 * np.arctan(h / (2 * f)))))
+                                  fovy_deg=float(np.degrees(2 * np.arctan(h / (2 * f)))),
+                                  camera_roll=float(np.radians(roll)))
         if np.any(q0 < self.scene.lower) or np.any(q0 > self.scene.upper):
             raise ConfigError(f"{key}.q0", "outside the joint range")
         self.servo = VisualServo(self.cam, 14, gains=gains, solver=solver)

@@ -112,3 +112,19 @@ def test_plot_writes_fig_5_8_and_camera_frames(tmp_path):
     assert 0 <= x < 640 and 0 <= y < 480
     r, g, b = img.getpixel((int(x), int(y)))
     assert b > 150 and r < 100
+
+
+def test_camera_roll_rotates_the_image():
+    """``camera_roll`` mounts the camera about its optical axis: 180 deg turns the image
+    about its centre (Fig. 5.12's upside-down camera)."""
+    from teleop.slave.dual_arm import DualArmSlave
+
+    def tool_pixel(roll):
+        s = DualArmSlave(load_scenario(SCEN, [f"slave.options.camera_roll={roll}"]))
+        k = s.scene.kinematics(s.scene.q, s.scene.v)
+        return s.cam.project((s.goal.vertices() - k["o_c"]) @ k["R_c"]), s.p_t_ref
+
+    p0, ref0 = tool_pixel(0.0)
+    p1, ref1 = tool_pixel(180.0)
+    np.testing.assert_allclose(p1, np.array([640.0, 480.0]) - p0, atol=1e-6)
+    np.testing.assert_allclose(ref1, np.array([640.0, 480.0]) - ref0, atol=1e-9)

@@ -77,7 +77,7 @@ class DualArmScene:
 
     def __init__(self, camera_base: np.ndarray, tool_base: np.ndarray, goal: Box, occluder: Box, q0: np.ndarray,
                  dt: float, substep: float, joint_gains: tuple[float, float] = (1e4, 200.0),
-                 camera_frame: str = TCP, fovy_deg: float = 51.3) -> None:
+                 camera_frame: str = TCP, fovy_deg: float = 51.3, camera_roll: float = 0.0) -> None:
         import mujoco
 
         from teleop.common.sim.plants.arm import mjcf_from_pinocchio
@@ -86,6 +86,9 @@ class DualArmScene:
         self._mj = mujoco
         self.robot = RobotModel.panda(extra_frames=[] if camera_frame == TCP else [camera_frame])
         self.camera_frame = camera_frame
+        #: the camera's mounting about its optical axis [rad] (Fig. 5.11: sideways)
+        c, sn = np.cos(camera_roll), np.sin(camera_roll)
+        self.R_mount = np.array([[c, -sn, 0.0], [sn, c, 0.0], [0.0, 0.0, 1.0]])
         self.bases = (np.asarray(camera_base, float), np.asarray(tool_base, float))
         self.goal, self.occluder = goal, occluder
         xml = mjcf_from_pinocchio(self.robot.pin_model, {"tcp": TCP, "eye": camera_frame}, timestep=substep)
@@ -112,7 +115,10 @@ class DualArmScene:
         cam.name = "eye"
         cam.pos = np.asarray(site.pos, float).tolist()
         out = np.zeros(4)
-        mujoco.mju_mulQuat(out, np.asarray(site.quat, float), np.array([0.0, 1.0, 0.0, 0.0]))
+        q_roll = np.array([np.cos(camera_roll / 2), 0.0, 0.0, np.sin(camera_roll / 2)])
+        q_mid = np.zeros(4)
+        mujoco.mju_mulQuat(q_mid, np.asarray(site.quat, float), q_roll)
+        mujoco.mju_mulQuat(out, q_mid, np.array([0.0, 1.0, 0.0, 0.0]))
         cam.quat = out.tolist()
         cam.fovy = fovy_deg
         light = world.add_light()
@@ -147,7 +153,7 @@ class DualArmScene:
         J_c[:, :7] = kc.jacobian(self.camera_frame)
         J_t = np.zeros((3, 14))
         J_t[:, 7:] = kt.jacobian(TCP)[:3]
-        return {"R_c": np.array(Rc), "o_c": np.array(oc) + self.bases[0], "J_c": J_c,
+        return {"R_c": np.array(Rc) @ self.R_mount, "o_c": np.array(oc) + self.bases[0], "J_c": J_c,
                 "p_tool": np.array(pt) + self.bases[1], "J_tool": J_t}
 
     def move_occluder(self, center: np.ndarray) -> None:
