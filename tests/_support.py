@@ -2,6 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
+import os
+import shutil
+import subprocess
+
+import pytest
 from teleop.common.runtime.scenario import load_scenario
 from teleop.common.scenario.config import Scenario
 
@@ -45,3 +51,35 @@ def validate_log(path) -> dict[str, int]:
                 errors[channel.topic] = f"{err.message} at {list(err.path)} in {message.data[:300]!r}"
     assert not errors, f"{path}: records fail their schema: {errors}"
     return counts
+
+
+@contextlib.contextmanager
+def veth_namespaces(names: tuple[str, str], veths: tuple[str, str], addrs: tuple[str, str]):
+    """Two network namespaces joined by a veth pair, ``addrs[i]/24`` on ``veths[i]`` in
+    ``names[i]``, loopback up in both; removed on exit (root and iproute2 needed).
+
+    Only addresses inside these namespaces are used, and the namespaces are this test's
+    own (a stale pair of the same names is removed first).
+    """
+    if os.geteuid() != 0 or shutil.which("ip") is None:
+        pytest.fail("the namespace test needs root and iproute2 (CI runs as root)")
+
+    def ip(*args: str) -> None:
+        subprocess.run(["ip", *args], check=True, capture_output=True)
+
+    for ns in names:
+        subprocess.run(["ip", "netns", "del", ns], capture_output=True)
+    try:
+        for ns in names:
+            ip("netns", "add", ns)
+        ip("link", "add", veths[0], "type", "veth", "peer", "name", veths[1])
+        for ns, dev, addr in zip(names, veths, addrs, strict=True):
+            ip("link", "set", dev, "netns", ns)
+            ip("-n", ns, "addr", "add", f"{addr}/24", "dev", dev)
+            ip("-n", ns, "link", "set", dev, "up")
+            ip("-n", ns, "link", "set", "lo", "up")
+        yield
+    finally:
+        subprocess.run(["ip", "link", "del", veths[0]], capture_output=True)  # if not moved yet
+        for ns in names:
+            subprocess.run(["ip", "netns", "del", ns], capture_output=True)

@@ -8,13 +8,13 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import stat
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+from _support import veth_namespaces
 from cryptography import x509
 from cryptography.x509.oid import NameOID
 from teleop.certs import make_certs
@@ -141,29 +141,10 @@ ADDR = ("10.213.79.1", "10.213.79.2")
 PREFIX = "teleop/auth"
 
 
-def _ip(*args: str) -> None:
-    subprocess.run(["ip", *args], check=True, capture_output=True)
-
-
 @pytest.fixture
 def namespaces():
-    if os.geteuid() != 0 or shutil.which("ip") is None:
-        pytest.fail("the namespace test needs root and iproute2 (CI runs as root)")
-    for ns in NS:
-        subprocess.run(["ip", "netns", "del", ns], capture_output=True)
-    try:
-        for ns in NS:
-            _ip("netns", "add", ns)
-        _ip("link", "add", VETH[0], "type", "veth", "peer", "name", VETH[1])
-        for ns, dev, addr in zip(NS, VETH, ADDR, strict=True):
-            _ip("link", "set", dev, "netns", ns)
-            _ip("-n", ns, "addr", "add", f"{addr}/24", "dev", dev)
-            _ip("-n", ns, "link", "set", dev, "up")
-            _ip("-n", ns, "link", "set", "lo", "up")
+    with veth_namespaces(NS, VETH, ADDR):
         yield
-    finally:
-        for ns in NS:
-            subprocess.run(["ip", "netns", "del", ns], capture_output=True)
 
 
 def _scenario(tmp_path: Path, port: int, extra: str = "") -> Path:

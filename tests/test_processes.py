@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -15,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from _support import SHORT_PRESS, make_scenario
+from _support import SHORT_PRESS, make_scenario, veth_namespaces
 from teleop.common.runtime.mcaplog import is_complete, read_messages, read_topic_arrays
 from teleop.demo import free_port, loopback_overrides
 from teleop.runner import run_inprocess
@@ -134,30 +133,10 @@ NS = ("teleop-m", "teleop-s")
 ADDR = ("10.213.77.1", "10.213.77.2")
 
 
-def _ip(*args: str) -> None:
-    subprocess.run(["ip", *args], check=True, capture_output=True)
-
-
 @pytest.fixture
 def namespaces():
-    if os.geteuid() != 0 or shutil.which("ip") is None:
-        pytest.fail("the namespace test needs root and iproute2 (CI runs as root)")
-    for ns in NS:
-        subprocess.run(["ip", "netns", "del", ns], capture_output=True)
-    try:
-        for ns in NS:
-            _ip("netns", "add", ns)
-        _ip("link", "add", "tlp-m", "type", "veth", "peer", "name", "tlp-s")
-        _ip("link", "set", "tlp-m", "netns", NS[0])
-        _ip("link", "set", "tlp-s", "netns", NS[1])
-        for ns, dev, addr in zip(NS, ("tlp-m", "tlp-s"), ADDR, strict=True):
-            _ip("-n", ns, "addr", "add", f"{addr}/24", "dev", dev)
-            _ip("-n", ns, "link", "set", dev, "up")
-            _ip("-n", ns, "link", "set", "lo", "up")
+    with veth_namespaces(NS, ("tlp-m", "tlp-s"), ADDR):
         yield
-    finally:
-        for ns in NS:
-            subprocess.run(["ip", "netns", "del", ns], capture_output=True)
 
 
 def test_two_hosts_in_network_namespaces(namespaces, tmp_path: Path) -> None:
@@ -186,26 +165,12 @@ def _inproc(ov: list[str], out: Path) -> Path:
 def namespace_pair():
     """Two fresh network namespaces joined by a veth pair (names unique to this test
     run, so parallel runs never meet); removed afterwards. Yields (names, addresses)."""
-    if os.geteuid() != 0 or shutil.which("ip") is None:
-        pytest.fail("the namespace test needs root and iproute2 (CI runs as root)")
     tag = uuid.uuid4().hex[:6]
     names = (f"tlp-m-{tag}", f"tlp-s-{tag}")
     devs = (f"tv-m{tag}", f"tv-s{tag}")  # interface names: at most 15 characters
     addr = ("10.213.78.1", "10.213.78.2")
-    try:
-        for ns in names:
-            _ip("netns", "add", ns)
-        _ip("link", "add", devs[0], "type", "veth", "peer", "name", devs[1])
-        for ns, dev, a in zip(names, devs, addr, strict=True):
-            _ip("link", "set", dev, "netns", ns)
-            _ip("-n", ns, "addr", "add", f"{a}/24", "dev", dev)
-            _ip("-n", ns, "link", "set", dev, "up")
-            _ip("-n", ns, "link", "set", "lo", "up")
+    with veth_namespaces(names, devs, addr):
         yield names, addr
-    finally:
-        subprocess.run(["ip", "link", "del", devs[0]], capture_output=True)  # if not moved yet
-        for ns in names:
-            subprocess.run(["ip", "netns", "del", ns], capture_output=True)
 
 
 #: real-time stations get a larger CPU share than the machine's other work (as a
