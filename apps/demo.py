@@ -297,7 +297,7 @@ def _run(args: argparse.Namespace) -> int:
             print(f"  measured - injected delay {direction}: mean "
                   f"{(stats['measured_delay']['mean'] - stats['injected_delay']['mean']) * 1e3:.2f} ms")
     def na(x: float | None, fmt: str, scale: float = 1.0) -> str:
-        return "n/a" if x is None else format(x * scale, fmt)
+        return "n/a" if x is None else format(x * scale if scale != 1.0 else x, fmt)
 
     print(f"  contact: max force {m['max_contact_force']:.2f} N, hold force {na(m['hold_force_mean'], '.2f')} N, "
           f"contact losses {na(m['contact_losses'], 'd')}, hold fidelity {na(m['fidelity_hold'], '.3f')}, "

@@ -31,6 +31,7 @@ def test_demo_writes_logs_summary_and_plot(tmp_path: Path) -> None:
     assert s["max_contact_force_N"] > 1.0  # reached the wall
     assert 0 < s["free_motion_tracking_rms_m"] < 0.02
     assert s["metrics"]["finite"]
+    assert "hold fidelity n/a" in p.stdout  # 3 s end before the hold does
     # One machine, one clock: the estimated offset is 0 within its bound; lockstep logs
     # keep simulated (run) times.
     tb = s["time_base"]
@@ -55,3 +56,15 @@ def test_bad_scenario_fails_before_any_process(tmp_path: Path, args: list[str], 
 def test_every_command_has_help(cmd: str) -> None:
     p = run_cli(cmd, "--help", timeout=60)
     assert p.returncode == 0 and "usage: teleop" in p.stdout
+
+
+def test_default_demo_length_prints_every_metric(tmp_path: Path) -> None:
+    """The default scenario's full run (the one `./dev demo` runs, here in lockstep): the
+    hold window exists, so every metric of the printed summary is a number."""
+    out = tmp_path / "demo"
+    p = run_cli("demo", "--clock", "lockstep", "--no-plot", "--out", str(out))
+    assert p.returncode == 0, p.stderr
+    line = next(ln for ln in p.stdout.splitlines() if "contact:" in ln)
+    assert "contact losses 0," in line and "hold fidelity n/a" not in line and "stable True" in line, line
+    s = json.loads((out / "summary.json").read_text())
+    assert s["metrics"]["stable"] is True and s["metrics"]["contact_losses"] == 0
