@@ -2,15 +2,20 @@
 joint limits, robust occlusion rows, one QP) and the station tick, over the nominal
 lockstep run of ``sec5_5_occlusion.toml``. Prints p50/p99 [ms] against the issue's
 targets (controller p99 < 2 ms; a vision step < 50 ms for 20 Hz). The ``geometric``
-vision mode projects known models inside the controller step; the ``render`` mode
-(MuJoCo image + OpenCV + solvePnP) is not built, so no render figure is printed.
+vision mode projects known models inside the controller step; a second run in the
+``render`` mode times the vision step of each 20 Hz frame (MuJoCo offscreen render,
+then HSV segmentation + solvePnP of the goal and the occluder) and the ticks again.
 
-    .venv/bin/python benchmarks/bench_vision.py [--duration 8]
+    .venv/bin/python benchmarks/bench_vision.py [--duration 8]     # EGL is chosen when headless
 """
 
 from __future__ import annotations
 
-import argparse
+from teleop.common.stations.arm_view import prepare_offscreen_gl
+
+prepare_offscreen_gl(True)  # before MuJoCo loads
+
+import argparse  # noqa: E402
 import time
 from pathlib import Path
 
@@ -21,6 +26,58 @@ from teleop.common.runtime.scenario import load_scenario
 from teleop.slave.dual_arm import DualArmSlave
 
 SCEN = Path(__file__).resolve().parents[1] / "deploy" / "scenarios" / "sec5_5_occlusion.toml"
+
+
+def _pct(v: list[float] | np.ndarray) -> str:
+    v = np.asarray(v) * 1e3
+    return f"p50 {np.percentile(v, 50):.2f} ms, p99 {np.percentile(v, 99):.2f} ms"
+
+
+def _drive(s: DualArmSlave, wp: np.ndarray, duration: float) -> list[float]:
+    tick = []
+    for k in range(int(round(duration / s.dt))):
+        t = k * s.dt
+        xm = np.array([np.interp(t, wp[:, 0], wp[:, i]) for i in (1, 2, 3)])
+        t0 = time.perf_counter()
+        s.step(t, s.dt, SlaveReference(xm, np.zeros(3), np.zeros(3), np.zeros(3)), 0.0)
+        tick.append(time.perf_counter() - t0)
+    return tick
+
+
+def bench_render(duration: float) -> None:
+    import cv2
+
+    sc = load_scenario(SCEN, ["scenario.clock=lockstep", 'slave.options.camera.mode="render"'])
+    s = DualArmSlave(sc)
+    render, frame = [], []
+    scene_render = s.scene.render
+
+    def timed_render():
+        t0 = time.perf_counter()
+        img = scene_render()
+        render.append(time.perf_counter() - t0)
+        return img
+
+    s.scene.render = timed_render  # type: ignore[method-assign]
+    cam_frame = s.camera_frame
+
+    def timed_frame(t):
+        t0 = time.perf_counter()
+        out = cam_frame(t)
+        frame.append(time.perf_counter() - t0)
+        return out
+
+    s.camera_frame = timed_frame  # type: ignore[method-assign]
+    tick = _drive(s, np.array(sc.master.operator.waypoints), duration)
+    fr = np.array(frame[1:])  # the first frame opens the GL context
+    det = fr - np.array(render[1:])
+    p99 = np.percentile(fr, 99) * 1e3
+    print(f"vision step (render mode: render + segmentation + PnP, {fr.size} frames at 20 Hz, "
+          f"OpenCV {cv2.__version__}, MUJOCO_GL={__import__('os').environ.get('MUJOCO_GL', '') or 'default'}): "
+          f"{_pct(fr)} (target < 50 ms: {'met' if p99 < 50 else 'NOT met'})")
+    print(f"  offscreen render 640x480: {_pct(render[1:])}; segmentation + solvePnP (both boxes): {_pct(det)}")
+    print(f"  first frame (GL context): {frame[0] * 1e3:.1f} ms")
+    print(f"station tick in render mode: {_pct(tick)} (a frame tick every 12.5 ticks)")
 
 
 def main() -> None:
@@ -57,7 +114,7 @@ def main() -> None:
     tk = np.array(tick) * 1e3
     print(f"station tick (controller + plant + mj_ray judge + logs): p50 {np.percentile(tk, 50):.2f} ms, "
           f"p99 {np.percentile(tk, 99):.2f} ms (period {s.dt * 1e3:.0f} ms)")
-    print("vision step (render + detection + PnP): not built (geometric mode only)")
+    bench_render(a.duration)
 
 
 if __name__ == "__main__":

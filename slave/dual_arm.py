@@ -10,10 +10,19 @@ in the camera frame, ``v_t^c = k_v x_m^d`` (``velocity_scale`` k_v [1/s]); it is
 enabled from the first switch out of S_S (in S_S the system places tool and goal
 autonomously, Sec. 5.4.1).
 
-Vision (``camera.mode = "geometric"``): the features are the projections (5.1) of the
-known goal and occluder models and of the tool point (kinematics), every tick, plus
-bounded uniform noise ``camera.noise`` [px]. (The ``render`` mode of the issue, OpenCV
-on MuJoCo's image at 20 Hz with solvePnP, is not built.)
+Vision, ``camera.mode``: ``"geometric"`` (default): the features are the projections
+(5.1) of the known goal and occluder models and of the tool point (kinematics), every
+tick, plus bounded uniform noise ``camera.noise`` [px]. ``"render"``: every 50 ms (20 Hz,
+on the scenario clock: ticks 0, 13, 25, 38, ... at 250 Hz) MuJoCo renders the 640x480
+eye-in-hand image offscreen (EGL on a headless machine), OpenCV segments the goal
+(orange) and the occluder (green) by colour and ``cv2.solvePnP`` on each box's known
+corners gives its pose, hence the vertex depths of the interaction matrices
+(:mod:`~teleop.common.vision.pnp`); between frames the controller holds the last
+measured poses (world frame, reprojected with the camera arm's kinematics; the log's
+``frame`` and ``vision_age_s`` say which frame and how old), a frame that misses an
+object keeps its pose before (``goal_seen``, ``occluder_seen``). The tool point comes
+from the tool arm's kinematics projected into the image, every tick; ``camera.noise`` is
+not added (the image is the measurement).
 
 Options (``[slave.options]``): ``camera_roll`` [deg] (the camera's mounting about its
 optical axis: 90 = sideways, Fig. 5.11; 180 = upside down, Fig. 5.12), ``camera_base``, ``tool_base`` [m] (3), ``q0`` (14) [rad]
@@ -71,7 +80,17 @@ VISION_FIELDS: dict[str, str] = {
     "goal_distance": "number",   # |tool - goal top| [m]
     "goal_reached": "boolean",   # goal_distance <= goal_radius
     "status": "string",          # QP status
+    # render mode (geometric: frame -1, age 0, seen true): the camera frame the features
+    # come from, its age (the controller holds the last measurement between frames), and
+    # whether the frame measured the goal / the occluder (else the pose before is kept)
+    "frame": "integer",
+    "vision_age_s": "number",
+    "goal_seen": "boolean",
+    "occluder_seen": "boolean",
 }
+#: the render mode's camera period [s] (20 Hz: every 12.5 ticks at 250 Hz, on this clock)
+FRAME_PERIOD = 0.05
+
 TIMING_FIELDS: dict[str, str] = {"t": "number", "control": "number", "plant": "number"}
 
 
@@ -162,7 +181,11 @@ class DualArmSlave(SlaveStation):
         h = int(number(cam_t.get("height", 480), f"{key}.camera.height", lo=16))
         f = number(cam_t.get("focal", 500.0), f"{key}.camera.focal", lo=1.0)
         self.noise = number(cam_t.get("noise", 0.0), f"{key}.camera.noise", lo=0.0)
-        mode = choice(cam_t.get("mode", "geometric"), f"{key}.camera.mode", ("geometric",))
+        self.mode = choice(cam_t.get("mode", "geometric"), f"{key}.camera.mode", ("geometric", "render"))
+        if self.mode == "render":
+            from teleop.common.stations.arm_view import prepare_offscreen_gl
+
+            prepare_offscreen_gl(True)
         self.cam = PinholeCamera(w, h, f, f, w / 2.0, h / 2.0)
         occlusion = o.get("occlusion", True)
         if not isinstance(occlusion, bool):
@@ -178,7 +201,7 @@ class DualArmSlave(SlaveStation):
         roll = number(o.get("camera_roll", 0.0), f"{key}.camera_roll", lo=-180.0, hi=180.0)
         self.scene = DualArmScene(cb, tb, self.goal, self.occluder, q0, dt, st.substep,
                                   fovy_deg=float(np.degrees(2 * np.arctan(h / (2 * f)))),
-                                  camera_roll=float(np.radians(roll)))
+                                  camera_roll=float(np.radians(roll)), image_size=(h, w))
         if np.any(q0 < self.scene.lower) or np.any(q0 > self.scene.upper):
             raise ConfigError(f"{key}.q0", "outside the joint range")
         self.servo = VisualServo(self.cam, 14, gains=gains, solver=solver)
@@ -196,8 +219,17 @@ class DualArmSlave(SlaveStation):
         self.extra_topics = {"/vision": VISION_FIELDS, "/loop/dual_arm": TIMING_FIELDS}
         self._records: list[tuple[str, Mapping[str, Any]]] = []
         self._last = None
+        #: render mode: the camera's frame count and the time of the last frame
+        self.frame, self.frame_t = -1, 0.0
+        self.trackers = None
+        if self.mode == "render":
+            from teleop.common.vision.pnp import GOAL_HUE, OCCLUDER_HUE, BoxTracker
+
+            # priors: the scenario's placements (the occluder's path is unknown to the camera)
+            self.trackers = (BoxTracker(self.cam, np.array(self.goal.size), GOAL_HUE, np.array(self.goal.center)),
+                             BoxTracker(self.cam, np.array(self.occluder.size), OCCLUDER_HUE,
+                                        np.array(self.occluder.center)))
         self._measure()
-        del mode
 
     def __repr__(self) -> str:
         return (f"DualArmSlave(2 pandas, {self.cam.width}x{self.cam.height} px, k_v={self.k_v:g} 1/s, "
@@ -233,15 +265,21 @@ class DualArmSlave(SlaveStation):
 
         c0 = time.perf_counter()
         self.scene.move_occluder(self._occluder_at(t))
+        if self.trackers is not None and t >= (self.frame + 1) * FRAME_PERIOD - 1e-9:
+            self.camera_frame(t)
         k = self.scene.kinematics(self.scene.q_ref, self.qd)
         tele = self.fsm.state != "S_S"
         self.v_m_c = self.k_v * np.asarray(ref.x_md, float) if tele else np.zeros(3)
         v_tele = k["R_c"] @ self.v_m_c
         noise = None
-        if self.noise > 0:
+        if self.trackers is not None:
+            goal_v, occ_v = self.trackers[0].vertices(), self.trackers[1].vertices()
+        else:
+            goal_v, occ_v = self.goal.vertices(), self.occluder.vertices(self.scene.occluder_center)
+        if self.noise > 0 and self.trackers is None:
             noise = self.rng.uniform(-self.noise, self.noise, (1 + 8 + 8, 2))
         x = ServoInputs(R_c=k["R_c"], o_c=k["o_c"], J_c=k["J_c"], p_tool=k["p_tool"], J_tool=k["J_tool"],
-                        goal=self.goal.vertices(), occluder=self.occluder.vertices(self.scene.occluder_center),
+                        goal=goal_v, occluder=occ_v,
                         q=self.scene.q_ref, qd=self.qd, q_lower=self.scene.lower, q_upper=self.scene.upper,
                         q0=self.q0, v_tele=v_tele, R0_c=self.R0, p_t_ref=self.p_t_ref, p_g_ref=self.p_g_ref,
                         p_o_ref=self._o_ref(), noise_px=noise)
@@ -254,6 +292,20 @@ class DualArmSlave(SlaveStation):
         self.t = t + dt
         self._measure()
         self._timing = {"t": t, "control": c1 - c0, "plant": time.perf_counter() - c1}
+
+    def camera_frame(self, t: float) -> tuple[bool, bool]:
+        """One image of the ``render`` mode: MuJoCo's offscreen render at the plant's state,
+        colour segmentation and solvePnP of the goal and the occluder (:mod:`~teleop.common.vision.pnp`).
+        Returns whether each was measured (else its last estimate stays)."""
+        import cv2
+
+        assert self.trackers is not None
+        sc = self.scene
+        k = sc.kinematics(sc.q, sc.v)
+        hsv = cv2.cvtColor(sc.render(), cv2.COLOR_RGB2HSV)
+        self.frame += 1
+        self.frame_t = t
+        return tuple(tr.update(hsv, k["R_c"], k["o_c"]) for tr in self.trackers)  # type: ignore[return-value]
 
     def _measure(self) -> None:
         sc = self.scene
@@ -281,7 +333,10 @@ class DualArmSlave(SlaveStation):
             "in_fov": in_fov, "v_m_c": self.v_m_c.copy(), "v_s_c": v_s,
             "goal_distance": float(np.linalg.norm(k["p_tool"] - goal_top)),
             "goal_reached": bool(np.linalg.norm(k["p_tool"] - goal_top) <= self.goal_radius),
-            "status": "init" if out is None else out.status})]
+            "status": "init" if out is None else out.status,
+            "frame": self.frame, "vision_age_s": 0.0 if self.trackers is None else self.t - self.frame_t,
+            "goal_seen": self.trackers is None or self.trackers[0].seen,
+            "occluder_seen": self.trackers is None or self.trackers[1].seen})]
 
     def record(self) -> dict[str, Any]:
         k = self._kin

@@ -79,7 +79,7 @@ def test_moving_occluder_is_pushed_away_from_the_tool():
     ("slave.options.bogus=1", "slave.options.bogus"),
     ("slave.options.q0=[0,0,0]", "slave.options.q0"),
     ("slave.options.occluder.size=[0.1,0,0.1]", "slave.options.occluder.size"),
-    ("slave.options.camera.mode=\"render\"", "slave.options.camera.mode"),
+    ("slave.options.camera.mode=\"photo\"", "slave.options.camera.mode"),
     ("slave.options.occlusion=3", "slave.options.occlusion"),
 ])
 def test_bad_options_name_their_key(override, key):

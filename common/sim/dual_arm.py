@@ -77,13 +77,17 @@ class DualArmScene:
 
     def __init__(self, camera_base: np.ndarray, tool_base: np.ndarray, goal: Box, occluder: Box, q0: np.ndarray,
                  dt: float, substep: float, joint_gains: tuple[float, float] = (1e4, 200.0),
-                 camera_frame: str = TCP, fovy_deg: float = 51.3, camera_roll: float = 0.0) -> None:
+                 camera_frame: str = TCP, fovy_deg: float = 51.3, camera_roll: float = 0.0,
+                 image_size: tuple[int, int] = (480, 640)) -> None:
         import mujoco
 
         from teleop.common.sim.plants.arm import mjcf_from_pinocchio
         from teleop.common.sim.plants.mujoco_plant import MujocoPlant
 
         self._mj = mujoco
+        self._renderer: Any = None
+        #: (height, width) [px] of :meth:`render`'s image
+        self.image_size = (int(image_size[0]), int(image_size[1]))
         self.robot = RobotModel.panda(extra_frames=[] if camera_frame == TCP else [camera_frame])
         self.camera_frame = camera_frame
         #: the camera's mounting about its optical axis [rad] (Fig. 5.11: sideways)
@@ -165,6 +169,17 @@ class DualArmScene:
         self.loop.set(self.plant.time, self.q_ref, qd)
         self.plant.step(np.zeros(14))
         self.q_ref = self.q_ref + qd * self.plant.control_dt
+
+    def render(self) -> np.ndarray:
+        """The eye-in-hand camera's RGB image (h, w, 3) uint8 at the plant's state (MuJoCo
+        offscreen; ``MUJOCO_GL=egl`` on a headless machine, set before MuJoCo loads)."""
+        mj = self._mj
+        if self._renderer is None:
+            self._renderer = mj.Renderer(self.plant.model, *self.image_size)
+        mj.mj_kinematics(self.plant.model, self.plant.data)
+        mj.mj_camlight(self.plant.model, self.plant.data)
+        self._renderer.update_scene(self.plant.data, camera="eye")
+        return self._renderer.render()
 
     def hidden(self, o_c: np.ndarray, point: np.ndarray) -> bool:
         """Whether the occluder hides ``point`` from the camera at ``o_c`` (mj_ray)."""

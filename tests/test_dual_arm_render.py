@@ -1,0 +1,90 @@
+"""The dual-arm slave's ``render`` vision mode: MuJoCo offscreen images (EGL) at 20 Hz,
+colour segmentation and solvePnP of the goal and the occluder. Each check runs in a
+fresh interpreter so that the station picks the GL backend before MuJoCo is imported."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+SCEN = "deploy/scenarios/sec5_5_occlusion.toml"
+
+NOMINAL = f"""
+import json, os
+from teleop.common.runtime.scenario import load_scenario
+from teleop.runner import run_inprocess
+from teleop.summary import vision_summary
+sc = load_scenario("{SCEN}", ["scenario.clock=lockstep", 'slave.options.camera.mode="render"'])
+run = run_inprocess(sc)
+rec = run.slave.recorder
+cols = {{k: rec.columns(k) for k in rec._rows}}
+v = vision_summary(cols)["vision"]
+vis = cols["/vision"]
+print(json.dumps({{"gl": os.environ.get("MUJOCO_GL", ""), "occluded": v["occluded_frames"], "fov": v["fov_violations"],
+                  "states": v["states_visited"], "reached": v["goal_reached"], "t_end": float(vis["t"][-1]),
+                  "frames": int(vis["frame"].max()) + 1, "age_max": float(vis["vision_age_s"].max()),
+                  "age_min": float(vis["vision_age_s"].min()),
+                  "occluder_seen": int(vis["occluder_seen"].sum()), "goal_missed": int((~vis["goal_seen"]).sum())}}))
+"""
+
+#: PnP from a prior 1.5 cm off: the goal where the scenario puts it, the occluder moved
+#: into view (its top 0.2 m from the camera)
+DEPTHS = f"""
+import json, numpy as np
+from teleop.common.runtime.scenario import load_scenario
+from teleop.slave.dual_arm import DualArmSlave
+from teleop.common.vision.pnp import GOAL_HUE, OCCLUDER_HUE, BoxTracker
+import cv2
+s = DualArmSlave(load_scenario("{SCEN}", ['slave.options.camera.mode="render"']))
+sc = s.scene
+k = sc.kinematics(sc.q, sc.v)
+R, o = k["R_c"], k["o_c"]
+ray = R @ np.array([(200 - 320) / 500, (300 - 240) / 500, 1.0])
+c_occ = o + ray * (0.14 - o[2]) / ray[2]
+sc.move_occluder(c_occ)
+hsv = cv2.cvtColor(sc.render(), cv2.COLOR_RGB2HSV)
+out = {{}}
+for name, box, c, hue in (("goal", s.goal, np.array(s.goal.center), GOAL_HUE), ("occluder", s.occluder, c_occ, OCCLUDER_HUE)):
+    tr = BoxTracker(s.cam, np.array(box.size), hue, c + np.array([0.01, -0.01, 0.005]))
+    prior = np.abs(tr.depths(R, o) - (box.vertices(c) - o) @ R[:, 2]).max()
+    seen = tr.update(hsv, R, o)
+    true = (box.vertices(c) - o) @ R[:, 2]
+    out[name] = {{"seen": seen, "rel_err": float((np.abs(tr.depths(R, o) - true) / true).max()), "prior_err": float(prior),
+                  "z": true.tolist()}}
+print(json.dumps(out))
+"""
+
+
+def _run(script: str) -> dict:
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY", "MUJOCO_GL")}
+    out = subprocess.run([sys.executable, "-c", script], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def test_pnp_depths_match_the_true_depths():
+    """Tolerance: 2.5 % of the true depth (silhouette corners are whole pixels: at 0.47 m
+    the 6 cm goal spans ~65 px, one pixel ~1.5 % of its depth)."""
+    r = _run(DEPTHS)
+    for name in ("goal", "occluder"):
+        assert r[name]["seen"], name
+        assert r[name]["rel_err"] < 0.025, (name, r[name])
+        assert r[name]["prior_err"] >= 0.005           # the estimate moved from the prior
+    assert min(r["occluder"]["z"]) < 0.25 < max(r["goal"]["z"])    # two depth ranges
+
+
+def test_nominal_reach_in_render_mode_is_occlusion_free():
+    r = _run(NOMINAL)
+    assert r["gl"] == "egl"
+    assert r["occluded"] == 0 and r["fov"] == 0
+    assert r["states"][:3] == ["S_S", "S_A", "S_O"] and r["states"][-1] == "S_C" and r["reached"]
+    # 20 Hz: one frame per 50 ms, the controller between frames on a measurement <= 52 ms old
+    assert abs(r["frames"] - r["t_end"] / 0.05) <= 1
+    # (logged after the tick: the frame is one period, 4 ms, old at its own record)
+    assert r["age_min"] < 0.0041 and 0.048 <= r["age_max"] <= 0.0521
+    # the occluder is measured once in view (it starts out of the image)
+    assert r["occluder_seen"] > 1000 and r["goal_missed"] < 50
