@@ -128,6 +128,9 @@ class DualArmScene:
         light = world.add_light()
         light.pos = [0.5, 0.0, 2.5]
         light.dir = [0.0, 0.0, -1.0]
+        # no shadow map: on a software (llvmpipe) EGL context its pass is ~50 of the ~55 ms
+        # of a 640x480 frame; shadows only darken the floor, which segmentation ignores
+        spec.visual.quality.shadowsize = 0
         model = spec.compile()
         self.loop = _Loop(*joint_gains, model.nv)
         self.plant = MujocoPlant(model, dt, environments=[self.loop])
