@@ -55,6 +55,15 @@ for name, box, c, hue in (("goal", s.goal, np.array(s.goal.center), GOAL_HUE), (
     true = (box.vertices(c) - o) @ R[:, 2]
     out[name] = {{"seen": seen, "rel_err": float((np.abs(tr.depths(R, o) - true) / true).max()), "prior_err": float(prior),
                   "z": true.tolist()}}
+# lost: a prior 8 cm off (the matching fails) is found again by the overlap hypotheses
+from teleop.common.vision.pnp import estimate_pose, segment
+tr = BoxTracker(s.cam, np.array(s.occluder.size), OCCLUDER_HUE, c_occ + np.array([0.06, -0.05, 0.0]))
+sg = segment(hsv, OCCLUDER_HUE)
+direct = estimate_pose(s.cam, tr.box, sg[0], R.T, R.T @ (tr.c_w - o), cut=sg[1])
+seen = tr.update(hsv, R, o)
+true = (s.occluder.vertices(c_occ) - o) @ R[:, 2]
+out["lost"] = {{"seen": seen, "rel_err": float((np.abs(tr.depths(R, o) - true) / true).max()),
+               "c_err": float(np.linalg.norm(tr.c_w - c_occ)), "direct_failed": direct is None}}
 print(json.dumps(out))
 """
 
@@ -75,6 +84,8 @@ def test_pnp_depths_match_the_true_depths():
         assert r[name]["rel_err"] < 0.025, (name, r[name])
         assert r[name]["prior_err"] >= 0.005           # the estimate moved from the prior
     assert min(r["occluder"]["z"]) < 0.25 < max(r["goal"]["z"])    # two depth ranges
+    assert r["lost"]["direct_failed"]                  # the nearest-corner matching alone loses it
+    assert r["lost"]["seen"] and r["lost"]["rel_err"] < 0.025 and r["lost"]["c_err"] < 0.01, r["lost"]
 
 
 def test_nominal_reach_in_render_mode_is_occlusion_free():

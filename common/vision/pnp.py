@@ -7,8 +7,14 @@ into its corner pixels; each corner is matched to the nearest predicted silhouet
 vertex (the box's known corners at the last estimated pose, projected with the camera's
 pose from the kinematics, shifted onto the measured silhouette's centroid), and ``cv2.solvePnP`` (iterative, from that prediction) gives
 the box's pose in the camera frame, hence every vertex's depth Z for the interaction
-matrices (5.2). A silhouette touching the image border, too small, or with fewer than
-four matched corners gives no measurement (the caller keeps its last one).
+matrices (5.2). Where the image border cuts the silhouette only its corners off the
+border are used (the tall occluder enters the image that way, and is tracked from its
+known resting place as it does). A silhouette too small or with fewer than four matched
+corners (two for the translation alone) gives no measurement (the caller keeps its last one). With two or three matched corners
+only the translation is estimated (the orientation kept, a linear least squares on
+(5.1)); a cut silhouette is first matched at four times the radius, a translation step
+taken, and matched again. A box lost that way is found again by :func:`reacquire`
+(hypotheses from two corners, scored by the overlap of silhouettes).
 """
 
 from __future__ import annotations
@@ -19,7 +25,7 @@ import numpy as np
 
 from .camera import PinholeCamera
 
-__all__ = ["BoxTracker", "ColourBox", "GOAL_HUE", "OCCLUDER_HUE", "estimate_pose", "segment"]
+__all__ = ["BoxTracker", "ColourBox", "GOAL_HUE", "OCCLUDER_HUE", "estimate_pose", "reacquire", "segment"]
 
 #: OpenCV hue bands (0..180) of the scene's colours (dual_arm scene: goal rgba (1, .5, 0), occluder (.1, .7, .2))
 GOAL_HUE = (5, 30)
@@ -34,8 +40,11 @@ class ColourBox:
     hue: tuple[int, int]
 
 
-def segment(hsv: np.ndarray, hue: tuple[int, int], min_area: float = 40.0) -> np.ndarray | None:
-    """The silhouette's corner pixels (k, 2) of the largest blob in the hue band, or None."""
+def segment(hsv: np.ndarray, hue: tuple[int, int], min_area: float = 40.0,
+            mask_out: list | None = None) -> tuple[np.ndarray, bool] | None:
+    """The silhouette's corner pixels (k, 2) of the largest blob in the hue band and whether
+    the image border cuts it (its corners on the border are then dropped: they are not
+    the box's), or None. ``mask_out`` receives the blob's mask."""
     import cv2
 
     mask = cv2.inRange(hsv, np.array([hue[0], 80, 15], np.uint8), np.array([hue[1], 255, 255], np.uint8))
@@ -45,19 +54,22 @@ def segment(hsv: np.ndarray, hue: tuple[int, int], min_area: float = 40.0) -> np
     c = max(contours, key=cv2.contourArea)
     if cv2.contourArea(c) < min_area:
         return None
-    x, y, w, h = cv2.boundingRect(c)
-    H, W = mask.shape
-    if x <= 0 or y <= 0 or x + w >= W or y + h >= H:
-        return None  # cut by the image border: the silhouette is not the box's
+    if mask_out is not None:
+        blob = np.zeros_like(mask)
+        cv2.drawContours(blob, [c], -1, 255, cv2.FILLED)
+        mask_out.append(blob)
     hull = cv2.convexHull(c)
-    poly = cv2.approxPolyDP(hull, 2.0, True)
-    return poly.reshape(-1, 2).astype(float)
+    poly = cv2.approxPolyDP(hull, 2.0, True).reshape(-1, 2).astype(float)
+    H, W = mask.shape
+    inside = (poly[:, 0] > 2) & (poly[:, 1] > 2) & (poly[:, 0] < W - 3) & (poly[:, 1] < H - 3)
+    return poly[inside], bool(not inside.all())
 
 
 def estimate_pose(cam: PinholeCamera, box: ColourBox, corners_px: np.ndarray, R_co: np.ndarray,
-                  t_co: np.ndarray, match_px: float = 12.0) -> tuple[np.ndarray, np.ndarray] | None:
+                  t_co: np.ndarray, match_px: float = 12.0, cut: bool = False) -> tuple[np.ndarray, np.ndarray] | None:
     """solvePnP of ``box`` from its silhouette corners, starting at the predicted pose
-    (R_co, t_co) (object in the camera frame). Returns the new (R_co, t_co) or None."""
+    (R_co, t_co) (object in the camera frame); ``cut``: the image border cuts the
+    silhouette (no centroid alignment then). Returns the new (R_co, t_co) or None."""
     import cv2
 
     K = cam.matrix
@@ -68,24 +80,89 @@ def estimate_pose(cam: PinholeCamera, box: ColourBox, corners_px: np.ndarray, R_
     pred = cam.project(Pc)
     # the prior may be off by more than the matching radius: first shift the prediction so
     # that its silhouette's centroid is the measured one's
-    hull = cv2.convexHull(pred.astype(np.float32))
-    pred = pred + (_area_centroid(corners_px.astype(np.float32)) - _area_centroid(hull))
-    d = np.linalg.norm(corners_px[:, None, :] - pred[None, :, :], axis=2)
-    obj, img, used = [], [], set()
-    for i in np.argsort(d.min(axis=1)):
-        j = int(d[i].argmin())
-        if d[i, j] <= match_px and j not in used:
-            used.add(j)
-            obj.append(X[j]); img.append(corners_px[i])
-    if len(obj) < 4:
+    if not cut and len(corners_px) >= 3:
+        hull = cv2.convexHull(pred.astype(np.float32))
+        pred = pred + (_area_centroid(corners_px.astype(np.float32)) - _area_centroid(hull))
+    obj, img = _match(corners_px, pred, X, 4.0 * match_px if cut else match_px)
+    t_co = np.asarray(t_co, float)
+    if cut and len(obj) >= 2:
+        # the prediction may be far off where the box enters the image: a translation
+        # step (orientation kept), then match again at the normal radius
+        t_co = _translation(cam, R_co, obj, img)
+        if np.any(X @ R_co.T @ np.array([0.0, 0.0, 1.0]) + t_co[2] <= 1e-3):
+            return None
+        obj, img = _match(corners_px, cam.project(X @ R_co.T + t_co), X, match_px)
+    if len(obj) < 2:
         return None
+    if len(obj) < 4:
+        # too few corners for a full pose: the box's translation, its orientation kept
+        t = _translation(cam, R_co, obj, img)
+        if t[2] <= 1e-3 or np.abs(cam.project((obj @ R_co.T + t)) - img).max() > 3.0:
+            return None
+        return R_co, t
     rvec, _ = cv2.Rodrigues(R_co)
-    ok, rvec, tvec = cv2.solvePnP(np.array(obj), np.array(img), K, None, rvec.copy(), np.asarray(t_co, float).reshape(3, 1).copy(),
+    ok, rvec, tvec = cv2.solvePnP(obj, img, K, None, rvec.copy(), t_co.reshape(3, 1).copy(),
                                   useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE)
     if not ok:
         return None
     R, _ = cv2.Rodrigues(rvec)
     return R, tvec.ravel()
+
+
+def _match(corners_px: np.ndarray, pred: np.ndarray, X: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """Each measured corner to its nearest predicted vertex within ``radius`` [px], one-to-one."""
+    d = np.linalg.norm(corners_px[:, None, :] - pred[None, :, :], axis=2)
+    obj, img, used = [], [], set()
+    for i in np.argsort(d.min(axis=1)):
+        j = int(d[i].argmin())
+        if d[i, j] <= radius and j not in used:
+            used.add(j)
+            obj.append(X[j]); img.append(corners_px[i])
+    return np.array(obj).reshape(-1, 3), np.array(img).reshape(-1, 2)
+
+
+def _translation(cam: PinholeCamera, R_co: np.ndarray, obj: np.ndarray, img: np.ndarray) -> np.ndarray:
+    """Least-squares translation t of the box (orientation R_co known) from >= 2 corners:
+    (5.1) ``u = f_u (r_1·X + t_x) / (r_3·X + t_z) + o_u`` is linear in t."""
+    P = obj @ R_co.T
+    rows, rhs = [], []
+    for (x, y, z), (u, v) in zip(P, img):
+        rows.append([cam.fu, 0.0, cam.ou - u]); rhs.append((u - cam.ou) * z - cam.fu * x)
+        rows.append([0.0, cam.fv, cam.ov - v]); rhs.append((v - cam.ov) * z - cam.fv * y)
+    return np.linalg.lstsq(np.array(rows), np.array(rhs), rcond=None)[0]
+
+
+def reacquire(cam: PinholeCamera, box: ColourBox, corners_px: np.ndarray, blob: np.ndarray,
+              R_co: np.ndarray, min_iou: float = 0.8) -> np.ndarray | None:
+    """The box's translation (orientation ``R_co`` kept) when the prediction is lost (e.g.
+    it re-enters the image cut by the border): the two measured corners farthest apart
+    against every ordered pair of model corners (56 hypotheses, :func:`_translation`), the
+    hypothesis whose projected silhouette best overlaps the blob (IoU >= ``min_iou``)."""
+    import cv2
+
+    X = np.asarray(box.corners, float)
+    d = np.linalg.norm(corners_px[:, None] - corners_px[None], axis=2)
+    i, j = np.unravel_index(int(d.argmax()), d.shape)
+    area = float((blob > 0).sum())
+    best, best_t = min_iou, None
+    canvas = np.zeros_like(blob)
+    for a in range(8):
+        for b in range(8):
+            if a == b:
+                continue
+            t = _translation(cam, R_co, X[[a, b]], corners_px[[i, j]])
+            P = X @ R_co.T + t
+            if np.any(P[:, 2] <= 1e-3):
+                continue
+            pr = np.clip(cam.project(P), -1e4, 1e4)
+            canvas[:] = 0
+            cv2.fillConvexPoly(canvas, cv2.convexHull(pr.astype(np.int32)), 255)
+            inter = float(((canvas > 0) & (blob > 0)).sum())
+            union = area + float((canvas > 0).sum()) - inter
+            iou = inter / union if union > 0 else 0.0
+            if iou > best:
+                best, best_t = iou, t
+    return best_t
 
 
 def _area_centroid(poly: np.ndarray) -> np.ndarray:
@@ -118,10 +195,16 @@ class BoxTracker:
 
     def update(self, hsv: np.ndarray, R_c: np.ndarray, o_c: np.ndarray) -> bool:
         """One frame: ``hsv`` the image (OpenCV HSV), (R_c, o_c) the camera pose when it was taken."""
-        px = segment(hsv, self.box.hue)
+        blob: list = []
+        seg = segment(hsv, self.box.hue, mask_out=blob)
         est = None
-        if px is not None:
-            est = estimate_pose(self.cam, self.box, px, R_c.T @ self.R_wo, R_c.T @ (self.c_w - o_c))
+        if seg is not None:
+            R_co = R_c.T @ self.R_wo
+            est = estimate_pose(self.cam, self.box, seg[0], R_co, R_c.T @ (self.c_w - o_c), cut=seg[1])
+            if est is None and len(seg[0]) >= 2:
+                t = reacquire(self.cam, self.box, seg[0], blob[0], R_co)
+                if t is not None:
+                    est = estimate_pose(self.cam, self.box, seg[0], R_co, t, cut=seg[1]) or (R_co, t)
         self.seen = est is not None
         if est is not None:
             R_co, t_co = est
