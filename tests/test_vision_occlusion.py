@@ -201,3 +201,28 @@ def test_all_edges_at_once_equal_the_edge_rows():
         for a, b in zip(rows, ref):
             assert a.s == pytest.approx(b.s, abs=1e-12) and a.b == pytest.approx(b.b, rel=1e-9, abs=1e-6)
             np.testing.assert_allclose(a.A, b.A, rtol=1e-9, atol=1e-9)
+
+
+def test_clip_polygon_to_the_image_keeps_area_and_centroid_jacobians():
+    """The occluder's image area/centroid (the silhouette clipped to the image): the clipped
+    polygon's Jacobians match finite differences; a polygon inside is unchanged."""
+    import numpy as np
+
+    from teleop.common.vision.features import clip_polygon, polygon_features
+
+    rng = np.random.default_rng(0)
+    p = np.array([[-50.0, 10.0], [100.0, -30.0], [200.0, 100.0], [20.0, 700.0]])
+    P = rng.normal(size=(4, 2, 3))
+    cp, cP = clip_polygon(p, P, (0.0, 0.0), (640.0, 480.0))
+    assert cp[:, 0].min() >= 0.0 and cp[:, 1].max() <= 480.0 and len(cp) > len(p)
+    a, c, Pa, Pc = polygon_features(cp, cP)
+    assert a < polygon_features(p, P)[0]
+    dq = rng.normal(size=3) * 1e-6
+    cp2, _ = clip_polygon(p + np.einsum("ikn,n->ik", P, dq), P, (0.0, 0.0), (640.0, 480.0))
+    a2, c2, _, _ = polygon_features(cp2, cP)
+    assert abs((a2 - a) - Pa @ dq) < 1e-3 * abs(Pa @ dq)
+    np.testing.assert_allclose(c2 - c, Pc @ dq, rtol=1e-3)
+    inside = np.array([[10.0, 10.0], [100.0, 10.0], [50.0, 90.0]])
+    q, _ = clip_polygon(inside, P[:3], (0.0, 0.0), (640.0, 480.0))
+    np.testing.assert_allclose(q, inside)
+    assert len(clip_polygon(inside + 1000.0, P[:3], (0.0, 0.0), (640.0, 480.0))[0]) == 0

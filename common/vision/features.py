@@ -129,3 +129,39 @@ def convex_hull(p: np.ndarray) -> np.ndarray:
             upper.pop()
         upper.append(i)
     return np.array(lower[:-1] + upper[:-1], dtype=int)
+
+
+def clip_polygon(p: np.ndarray, P: np.ndarray, lo: tuple[float, float],
+                 hi: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
+    """The convex polygon ``p`` (m, 2) with vertex Jacobians ``P`` (m, 2, n) clipped to the
+    image rectangle [lo, hi] (Sutherland-Hodgman), the new vertices' Jacobians by the chain
+    rule: on the edge a -> b cut by the line ``u_k = c``, ``x = a + s (b - a)`` with
+    ``s = (c - a_k) / (b_k - a_k)``, ``ṡ = -(ȧ_k (b_k - a_k) + (c - a_k)(ḃ_k - ȧ_k)) / (b_k - a_k)²``.
+    This is what a camera measures of the occluder: its area and centroid in the image
+    (a silhouette reaching past the image, or nearly through the camera plane, otherwise
+    has a huge, meaningless area). Returns (k, 2), (k, 2, n); k = 0 if nothing is inside."""
+    pts = [np.asarray(v, float) for v in p]
+    jac = [np.asarray(J, float) for J in P]
+    for k, c, keep_above in ((0, lo[0], True), (0, hi[0], False), (1, lo[1], True), (1, hi[1], False)):
+        if not pts:
+            break
+        out_p, out_J = [], []
+        m = len(pts)
+        for i in range(m):
+            a, b = pts[i], pts[(i + 1) % m]
+            Ja, Jb = jac[i], jac[(i + 1) % m]
+            ina = a[k] >= c if keep_above else a[k] <= c
+            inb = b[k] >= c if keep_above else b[k] <= c
+            if ina:
+                out_p.append(a); out_J.append(Ja)
+            if ina != inb:
+                d = b[k] - a[k]
+                s = (c - a[k]) / d
+                ds = -(Ja[k] * d + (c - a[k]) * (Jb[k] - Ja[k])) / d ** 2
+                out_p.append(a + s * (b - a))
+                out_J.append(Ja + s * (Jb - Ja) + np.outer(b - a, ds))
+        pts, jac = out_p, out_J
+    n = P.shape[2] if P.ndim == 3 else 0
+    if len(pts) < 3:
+        return np.zeros((0, 2)), np.zeros((0, 2, n))
+    return np.array(pts), np.array(jac)

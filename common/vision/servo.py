@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .camera import PinholeCamera
-from .features import camera_jacobian, convex_hull, polygon_features, tool_point_features, world_point_features
+from .features import camera_jacobian, clip_polygon, convex_hull, polygon_features, tool_point_features, world_point_features
 from .occlusion import EdgeRow, occlusion_rows, segment_crosses_polygon
 from .servo_fsm import STATE_TASKS, FsmInputs, FsmParams
 
@@ -142,7 +142,12 @@ class VisualServo:
         a_g, c_g, Pa_g, Pc_g = polygon_features(pg_v[hg], Pg_v[hg])
         ho = convex_hull(po_v)
         poly, Ppoly = po_v[ho], Po_v[ho]
-        a_o, c_o, Pa_o, Pc_o = polygon_features(poly, Ppoly)
+        # the occluder's area and centroid as the image shows them (clipped to it); the
+        # occlusion rows keep the whole silhouette
+        cp, cP = clip_polygon(poly, Ppoly, (0.0, 0.0), (float(cam.width), float(cam.height)))
+        a_o, c_o, Pa_o, Pc_o = polygon_features(cp, cP) if len(cp) else polygon_features(poly, Ppoly)
+        if not len(cp):
+            a_o, Pa_o = 0.0, np.zeros_like(Pa_o)
         Jcc = camera_jacobian(x.R_c, x.J_c)
         tasks: list[tuple[np.ndarray, np.ndarray, float]] = []
         names = STATE_TASKS[state]["cost"]
