@@ -17,10 +17,9 @@ from typing import Any
 
 import numpy as np
 from teleop.channel.schemes.base import MasterView
-from teleop.common.errors import ConfigError
 from teleop.common.runtime.registry import register_station_factory
 from teleop.common.scenario.config import Scenario
-from teleop.common.stations.base import MasterStation
+from teleop.common.stations.base import MasterStation, build_station
 from teleop.master.arm import ArmMaster
 from teleop.master.operator import make_reference
 
@@ -95,15 +94,7 @@ MASTER_STATIONS: dict[str, type[MasterStation]] = {"ideal": IdealMaster, "arm": 
 
 def make_master_station(scenario: Scenario) -> MasterStation:
     """The master station the scenario names (``master.kind``)."""
-    kind = scenario.master.kind
-    if kind not in MASTER_STATIONS:
-        raise ConfigError("master.kind", f"unknown station kind {kind!r}; known: {', '.join(sorted(MASTER_STATIONS))}")
-    cls = MASTER_STATIONS[kind]
-    options = scenario.master.options
-    if options and not getattr(cls, "takes_options", True):
-        raise ConfigError(f"master.options.{next(iter(options))}",
-                          f"station kind {kind!r} takes no options (remove [master.options])")
-    return cls(scenario)
+    return build_station("master", MASTER_STATIONS, scenario)
 
 
 register_station_factory("master", make_master_station)

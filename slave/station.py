@@ -18,10 +18,9 @@ from typing import Any
 
 import numpy as np
 from teleop.channel.schemes.base import SlaveReference, SlaveView
-from teleop.common.errors import ConfigError
 from teleop.common.runtime.registry import register_station_factory
 from teleop.common.scenario.config import Scenario
-from teleop.common.stations.base import SlaveStation
+from teleop.common.stations.base import SlaveStation, build_station
 from teleop.slave.arm import ArmSlave
 from teleop.slave.environment import Wall
 from teleop.slave.dual_arm import DualArmSlave
@@ -101,15 +100,7 @@ SLAVE_STATIONS: dict[str, type[SlaveStation]] = {"ideal": IdealSlave, "arm": Arm
 
 def make_slave_station(scenario: Scenario) -> SlaveStation:
     """The slave station the scenario names (``slave.kind``)."""
-    kind = scenario.slave.kind
-    if kind not in SLAVE_STATIONS:
-        raise ConfigError("slave.kind", f"unknown station kind {kind!r}; known: {', '.join(sorted(SLAVE_STATIONS))}")
-    cls = SLAVE_STATIONS[kind]
-    options = scenario.slave.options
-    if options and not getattr(cls, "takes_options", True):
-        raise ConfigError(f"slave.options.{next(iter(options))}",
-                          f"station kind {kind!r} takes no options (remove [slave.options])")
-    return cls(scenario)
+    return build_station("slave", SLAVE_STATIONS, scenario)
 
 
 register_station_factory("slave", make_slave_station)

@@ -15,8 +15,9 @@ from typing import Any
 
 import numpy as np
 from teleop.channel.schemes.base import MasterView, SlaveReference, SlaveView
+from teleop.common.errors import ConfigError
 
-__all__ = ["MasterStation", "SlaveStation", "StationExtras"]
+__all__ = ["MasterStation", "SlaveStation", "StationExtras", "build_station"]
 
 
 class StationExtras:
@@ -74,3 +75,21 @@ class SlaveStation(StationExtras, ABC):
     @abstractmethod
     def record(self) -> dict[str, Any]:
         """Logged state: t, x_s, v_s, F_e, x_ref (k_p x_m^d), contact."""
+
+
+def build_station(role: str, kinds: Mapping[str, type], scenario: Any) -> Any:
+    """The station of ``role`` that ``[ROLE] kind`` names, from that role's kind registry.
+
+    Raises:
+        ConfigError: an unknown kind (the message lists the known ones), or options
+            given to a kind that takes none (``takes_options = False``).
+    """
+    cfg = getattr(scenario, role)
+    kind = cfg.kind
+    if kind not in kinds:
+        raise ConfigError(f"{role}.kind", f"unknown station kind {kind!r}; known: {', '.join(sorted(kinds))}")
+    cls = kinds[kind]
+    if cfg.options and not getattr(cls, "takes_options", True):
+        raise ConfigError(f"{role}.options.{next(iter(cfg.options))}",
+                          f"station kind {kind!r} takes no options (remove [{role}.options])")
+    return cls(scenario)
