@@ -155,6 +155,26 @@ class TimeBase:
         return out
 
 
+def check_skew_window(tb: TimeBase, clock_skew_s: float) -> None:
+    """Refuses a time base whose offset is known less well than ``[limits] clock_skew``.
+
+    The receive window admits stamps at most ``clock_skew`` ahead of the receiver's
+    clock (:mod:`teleop.common.scenario.safety`): with the offset known to
+    +-``uncertainty``, a genuine peer's stamp may lead by that much, so the window must
+    be at least as wide, or genuine packets would be rejected as ``future``.
+
+    Raises:
+        ClockSyncError: the uncertainty exceeds the window, naming the key to raise.
+    """
+    if tb.clock != "realtime":
+        return
+    if tb.uncertainty_ns > clock_skew_s * 1e9:
+        raise ClockSyncError(
+            f"limits.clock_skew: the stations' clocks agree only to +-{tb.uncertainty_ns * 1e-6:.1f} ms "
+            f"(best round trip {tb.rtt_ns * 1e-6:.1f} ms), wider than the {clock_skew_s * 1e3:g} ms window; "
+            f"raise limits.clock_skew to at least {tb.uncertainty_ns * 2e-9:.3g} s")
+
+
 def simulated_time_base(role: str) -> TimeBase:
     """The time base of a run with one process or simulated time: no offset at all."""
     return TimeBase(role, 0, 0, 0, 0, 0, clock="simulated")

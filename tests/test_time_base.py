@@ -15,7 +15,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 from _support import SHORT_PRESS, make_scenario, validate_log
-from teleop.channel.clock_sync import CTL_PING, Exchange, best_exchange, synchronise
+from teleop.channel.clock_sync import (CTL_PING, ClockSyncError, Exchange, TimeBase, best_exchange,
+                                      check_skew_window, simulated_time_base, synchronise)
 from teleop.common.runtime.mcaplog import read_arrays, read_metadata
 from teleop.common.wire.messages import decode_control
 from teleop.runner import run_inprocess
@@ -94,6 +95,16 @@ def test_synchronise_recovers_a_skewed_clock_and_agrees_one_start() -> None:
     # its offset.
     assert abs(skew + slave.to_reference_ns) <= slave.uncertainty_ns
     assert 0 < slave.start_ns - time.time_ns() < 100 * MS
+
+
+def test_the_receive_window_must_cover_the_offset_uncertainty() -> None:
+    """[limits] clock_skew (0.02 s by default, issue 10's follow-up) is how far a stamp may
+    lead the receiver's clock; a time base known less well than that is refused at
+    start, naming the key, rather than rejecting genuine packets as "future"."""
+    check_skew_window(TimeBase("slave", 1, 5 * MS, 19 * MS, 38 * MS, 16), 0.02)
+    with pytest.raises(ClockSyncError, match=r"limits\.clock_skew.*at least 0\.042 s"):
+        check_skew_window(TimeBase("slave", 1, 5 * MS, 21 * MS, 42 * MS, 16), 0.02)
+    check_skew_window(simulated_time_base("slave"), 0.0)  # lockstep: times are simulated
 
 
 LOCKSTEP = [*SHORT_PRESS, "scenario.duration=2.5", 'scenario.clock="lockstep"']

@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from teleop.channel.clock_sync import check_skew_window
 from teleop.common.errors import ConfigError, TeleopError
 from teleop.common.runtime.mcaplog import McapLog
 from teleop.common.runtime.scenario import load_scenario
@@ -114,6 +115,7 @@ def run_station(role: str, scenario: Scenario, out_dir: str | Path,
             log.info("%s: slave clock - master clock = %.3f +- %.3f ms", role,
                      time_base.offset_ns * 1e-6, time_base.uncertainty_ns * 1e-6)
             mlog.add_metadata("clock", time_base.metadata(realtime=not lockstep))
+            check_skew_window(time_base, scenario.limits.clock_skew)
             try:
                 if lockstep:
                     stats = lockstep_loop(node, transport, timeout_s=scenario.transport.lockstep_timeout)

@@ -67,7 +67,7 @@ file (each uses its part). Its tables and keys, with units and defaults (the def
     workspace = 0.0          # half-width of the box around the start pose [m] (0.35)
     velocity = 0.0           # speed limit of received states and jumps [m/s] (3.5)
     force = 0.0              # bound of received forces [N] (10 x the larger max_force)
-    clock_skew = 0.25        # how far apart the stations' clocks may be [s]
+    clock_skew = 0.02        # how far a stamp may lead the receiver's clock [s] (>= the offset uncertainty)
     max_latency = 1.0        # oldest packet accepted, behind the receiver's clock [s]
 
     [transport]
@@ -264,7 +264,7 @@ class LimitsConfig:
     workspace: float = _f(0.0, lo=0.0, hi=100.0, doc="half-width of the box around the start pose [m]")
     velocity: float = _f(0.0, lo=0.0, hi=1000.0, doc="[m/s]")
     force: float = _f(0.0, lo=0.0, hi=1e6, doc="[N]")
-    clock_skew: float = _f(0.25, lo=0.0, hi=60.0, doc="[s]")
+    clock_skew: float = _f(0.02, lo=0.0, hi=60.0, doc="how far a stamp may lead the receiver's clock [s]")
     max_latency: float = _f(1.0, lo=0.0, lo_open=True, hi=60.0, doc="[s]")
 
 
