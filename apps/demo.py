@@ -8,6 +8,13 @@ time by default; ``--station arm`` runs the 7-DoF MPSMC arms of Sec. 4.7 instead
 ``teleop slave`` process with its own Zenoh session (peer mode on a free loopback
 port, multicast scouting off). ``--out DIR`` receives ``master.mcap``, ``slave.mcap``, the
 stations' reports, ``summary.json`` and ``plot.png``.
+
+A hands-on experiment file (tables ``[assist]``/``[experiment]``, thesis Sec. 6.4:
+``deploy/scenarios/sec6_4_assist.toml``) is no teleoperation: ``teleop demo -s FILE``
+runs it in this process as ``teleop intent assist`` does (one implementation,
+:func:`teleop.common.stations.hands_on_experiment.run_experiment`), lockstep unless
+``--clock realtime``, and writes ``summary.json`` with the ``assistance`` block, subject
+0's logs and Figs. 6.10-6.13.
 """
 
 from __future__ import annotations
@@ -43,8 +50,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a scenario key (repeatable)")
     p.add_argument("--out", "-o", metavar="DIR", default="out/demo", help="output directory (default: out/demo)")
-    p.add_argument("--clock", choices=("realtime", "lockstep"), default="realtime",
-                   help="wall-clock loops (default) or deterministic lockstep")
+    p.add_argument("--clock", choices=("realtime", "lockstep"), default=None,
+                   help="wall-clock loops (default) or deterministic lockstep (a hands-on "
+                        "experiment file, Sec. 6.4: lockstep by default)")
     p.add_argument("--duration", type=float, help="run length [s] (default: the scenario's)")
     p.add_argument("--no-plot", action="store_true", help="skip plot.png")
     p.add_argument("--station", choices=("ideal", "arm"), default=None,
@@ -223,8 +231,42 @@ def run(args: argparse.Namespace) -> int:
         return 130
 
 
+def _run_hands_on(args: argparse.Namespace) -> int:
+    """The Sec. 6.4 hands-on experiment (``[assist]``/``[experiment]`` file)."""
+    from teleop.common.intent._torch import require_torch
+    from teleop.common.stations.hands_on_experiment import run_experiment
+
+    clock = args.clock or "lockstep"
+    from teleop.common.errors import ConfigError
+
+    try:
+        for flag, given in (("--station", getattr(args, "station", None)), ("--live", getattr(args, "live", None))):
+            if given:
+                raise ConfigError(flag, "not for a hands-on experiment file (no master and slave stations)")
+        if args.duration is not None:
+            raise ConfigError("--duration", "a hands-on experiment lasts its sequence; shorten it with "
+                                            "--set experiment.subjects=N or experiment.sequence=[...]")
+        require_torch()
+        plot = None
+        if not args.no_plot:
+            from teleop.intent_plots import plot_experiment as plot
+        print(f"teleop demo: hands-on assistance (Sec. 6.4) {args.scenario}, {clock} -> {args.out}/", flush=True)
+        run_experiment(args.scenario, list(args.overrides), Path(args.out), clock=clock,
+                       log=lambda s: print(f"  {s}", flush=True), plot=plot)
+    except TeleopError as exc:
+        print(f"teleop demo: error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
 def _run(args: argparse.Namespace) -> int:
     from teleop.summary import summarize_run
+    from teleop.common.stations.hands_on_experiment import is_assist_scenario
+
+    if is_assist_scenario(args.scenario):
+        return _run_hands_on(args)
+    if args.clock is None:
+        args.clock = "realtime"
 
     station = getattr(args, "station", None)
     if station == "arm" and args.scenario is None:

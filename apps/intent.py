@@ -5,7 +5,7 @@
     teleop intent data  [--seed N] [--n-direct 500 --n-change 500] --out DIR
     teleop intent train --data DIR --out DIR [--augment N] [--seed N] [--lm-epochs N] [--epochs N]
     teleop intent eval  [--models DIR] --data DIR --out DIR
-    teleop intent assist [-s FILE] [--set K=V ...] [--subjects N] --out DIR
+    teleop intent assist [-s FILE] [--set K=V ...] [--subjects N] [--clock lockstep|realtime] --out DIR
 
 ``data`` writes ``DIR/train.{npz,json}`` and an independently seeded ``DIR/val.{npz,json}``
 (Sec. 6.2.1). ``train`` trains the predictor SRN (Fig. 6.3, Levenberg-Marquardt), its
@@ -15,7 +15,8 @@ metadata. ``eval`` (default models: the shipped ones) writes ``eval.json`` and t
 ``prediction.png`` (Fig. 6.4), ``confusion.png`` / ``roc.png`` (Fig. 6.6) and
 ``loss.png`` (Fig. 6.7). ``assist`` runs the hands-on shared-control station of Sec. 6.3
 (default scenario ``deploy/scenarios/sec6_4_assist.toml``) for simulated subjects with
-and without assistance and writes ``summary.json`` and Figs. 6.11-6.13.
+and without assistance and writes ``summary.json`` and Figs. 6.11-6.13 (``teleop demo -s
+FILE`` runs the same experiment).
 
 Needs torch (the ``intent`` extra); without it the command says how to install it.
 Exit codes: 0 success, 1 a run failed, 2 bad input.
@@ -63,6 +64,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     a.add_argument("--subjects", type=int, default=None, help="number of simulated subjects (overrides the file)")
     a.add_argument("--models", type=Path, default=None)
     a.add_argument("--out", required=True, type=Path)
+    a.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep",
+                   help="lockstep (default, reproducible) or every tick paced to the wall clock")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -144,5 +147,5 @@ def _assist(args: argparse.Namespace) -> int:
     from .intent_plots import plot_experiment
 
     run_experiment(args.scenario, args.set, args.out, subjects=args.subjects, models=args.models,
-                   log=lambda s: print(s, flush=True), plot=plot_experiment)
+                   log=lambda s: print(s, flush=True), plot=plot_experiment, clock=args.clock)
     return 0

@@ -242,6 +242,41 @@ def plot_experiment(first, rows: list[dict], summ: dict, a, beta: float | None, 
     return paths
 
 
+def is_experiment_output(path: str | Path) -> bool:
+    """Whether ``path`` is a hands-on experiment's output: its folder or its summary.json."""
+    p = Path(path)
+    p = p / "summary.json" if p.is_dir() else p
+    if p.name != "summary.json" or not p.is_file():
+        return False
+    import json
+
+    try:
+        return "per_subject" in json.loads(p.read_text()).get("assistance", {})
+    except (ValueError, AttributeError):
+        return False
+
+
+def replot_experiment(path: str | Path, out: str | Path | None = None) -> list[Path]:
+    """Figs. 6.10-6.13 again from an experiment's output (``summary.json`` and subject 0's
+    logs beside it), into ``out`` (default: that folder)."""
+    import json
+
+    from teleop.common.errors import TeleopError
+    from teleop.common.stations.hands_on_experiment import FIRST_LOGS, assist_config_of, load_first
+
+    p = Path(path)
+    p = p / "summary.json" if p.is_dir() else p
+    summary = json.loads(p.read_text())
+    logs = p.parent / FIRST_LOGS
+    if not logs.is_file():
+        raise TeleopError(f"{logs}: missing (subject 0's logs, written by the experiment beside summary.json)")
+    target = Path(out) if out is not None else p.parent
+    target.mkdir(parents=True, exist_ok=True)
+    summ = summary["assistance"]
+    return plot_experiment(load_first(logs), summ["per_subject"], summ, assist_config_of(summary),
+                           summary.get("bayes_beta"), target)
+
+
 def _save(fig, path: Path) -> Path:
     fig.tight_layout()
     fig.savefig(path, dpi=110)

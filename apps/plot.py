@@ -29,6 +29,10 @@ by the state topic it holds. ``wall_x`` is either a number (the wall along axis
 (``null`` where there is no wall).
 
 Array fields (shape (N, dof)) are drawn for one Cartesian axis, ``--axis``.
+
+Given the output folder (or ``summary.json``) of a hands-on experiment (thesis Sec. 6.4,
+``teleop demo -s deploy/scenarios/sec6_4_assist.toml``), it draws Figs. 6.10-6.13 again
+from subject 0's saved logs and the summary (:mod:`teleop.intent_plots`).
 """
 
 from __future__ import annotations
@@ -393,9 +397,11 @@ def _plot(paths: Sequence[str | Path], out: str | Path | None = None, *, axis: i
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Adds the ``teleop plot`` arguments to ``parser``."""
     parser.add_argument("logs", nargs="+", type=Path, metavar="LOG.mcap",
-                        help="master and/or slave MCAP logs")
+                        help="master and/or slave MCAP logs, or the output folder (or summary.json) "
+                             "of a hands-on experiment (Sec. 6.4: Figs. 6.10-6.13)")
     parser.add_argument("--out", type=Path, default=None, metavar="FILE.png",
-                        help="output image (default: plot.png beside the first log)")
+                        help="output image (default: plot.png beside the first log; a hands-on "
+                             "experiment: a folder, default its own)")
     parser.add_argument("--axis", type=int, default=0, metavar="N",
                         help="Cartesian axis to draw for array fields (default 0)")
     parser.add_argument("--joint", type=int, default=3, metavar="J",
@@ -409,6 +415,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Runs ``teleop plot``; returns 0, or 2 with one message on stderr on error."""
     try:
+        if len(args.logs) == 1 and args.logs[0].suffix != ".mcap":
+            from teleop.intent_plots import is_experiment_output, replot_experiment
+
+            if is_experiment_output(args.logs[0]):
+                for out in replot_experiment(args.logs[0], args.out):
+                    print(out)
+                return 0
         written = _plot(args.logs, args.out, axis=args.axis, tmin=args.tmin, tmax=args.tmax, joint=args.joint)
     except (TeleopError, OSError) as exc:
         print(f"teleop plot: error: {exc}", file=sys.stderr)

@@ -24,8 +24,16 @@ from teleop.common.intent.data import DEFAULT_GOALS
 from teleop.common.intent.worker import InferenceWorker
 from teleop.common.stations.hands_on import AssistedLoop, HandsOnArm, Segment, SimulatedHuman
 
-__all__ = ["AssistConfig", "ExperimentConfig", "load_assist_scenario", "make_subjects", "run_subject", "run_experiment",
-           "assistance_summary"]
+__all__ = ["AssistConfig", "ExperimentConfig", "is_assist_scenario", "load_assist_scenario", "make_subjects",
+           "run_subject", "run_experiment", "assistance_summary", "save_first", "load_first", "assist_config_of", "CLOCKS",
+           "FIRST_LOGS"]
+
+#: how a run is clocked: ``lockstep`` (as fast as it computes, each estimate used exactly
+#: ``latency`` ticks after its sample: reproducible) or ``realtime`` (every Ts tick paced
+#: to the wall clock, the networks' newest finished estimate used, never waited for)
+CLOCKS = ("lockstep", "realtime")
+#: subject 0's two runs with their per-tick logs, beside ``summary.json`` (for ``teleop plot``)
+FIRST_LOGS = "subject0_logs.npz"
 
 DEFAULT_SCENARIO = Path(__file__).resolve().parents[2] / "deploy" / "scenarios" / "sec6_4_assist.toml"
 
@@ -129,6 +137,18 @@ def _target(name: str, e: ExperimentConfig, key: str) -> tuple[np.ndarray, int]:
     raise ConfigError(key, f"unknown target {name!r}: G1..G{len(DEFAULT_GOALS)} or N1..N{len(e.null_points)}")
 
 
+def is_assist_scenario(path: str | Path | None) -> bool:
+    """Whether the TOML file is a hands-on experiment (tables ``[assist]``/``[experiment]``,
+    no teleoperation ``[scenario]``), so that ``teleop demo -s FILE`` runs it here."""
+    if path is None or not Path(path).is_file():
+        return False
+    try:
+        doc = tomllib.loads(Path(path).read_text(encoding="utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError, OSError):
+        return False  # the teleoperation loader reports it, naming the file
+    return bool({"assist", "experiment"} & set(doc)) and "scenario" not in doc
+
+
 def load_assist_scenario(path: str | Path | None, overrides: list[str] = ()) -> tuple[AssistConfig, ExperimentConfig]:
     p = DEFAULT_SCENARIO if path is None else Path(path)
     if not p.is_file():
@@ -192,6 +212,9 @@ class RunResult:
     samples: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0))  #: 5 Hz ticks
     segment_starts: list[int] = field(default_factory=list)
     final_error: float = 0.0
+    clock: str = "lockstep"
+    deadline_misses: int = 0  #: realtime: ticks that ended later than one period past their slot
+    worst_lateness: float = 0.0  #: realtime: latest end of a tick past its slot [s]
 
     @property
     def energy_per_length(self) -> float:
@@ -199,8 +222,14 @@ class RunResult:
 
 
 def run_subject(a: AssistConfig, e: ExperimentConfig, subject: Subject, assisted: bool, models: dict,
-                max_time: float = 200.0, keep_log: bool = False) -> RunResult:
-    """One subject's pass through the sequence, with or without the assistance."""
+                max_time: float = 200.0, keep_log: bool = False, clock: str = "lockstep") -> RunResult:
+    """One subject's pass through the sequence, with or without the assistance.
+
+    ``clock``: one of :data:`CLOCKS`. The networks run on their own thread either way;
+    in real time the loop ticks every Ts of wall time and uses the newest estimate.
+    """
+    if clock not in CLOCKS:
+        raise ConfigError("clock", f"must be one of {CLOCKS}, got {clock!r}")
     from teleop.common.intent.models import IntentEstimator
 
     wmap = WorkspaceMap(np.array(a.workspace_origin), a.workspace_size)
@@ -211,15 +240,25 @@ def run_subject(a: AssistConfig, e: ExperimentConfig, subject: Subject, assisted
                            lambda d: max(1.0, d / subject.speed), dwell=e.dwell)
     human_box.append(human)
     est = IntentEstimator(models["predictor"], models[a.classifier])
-    worker = InferenceWorker(est, lockstep=True, latency=a.latency)
+    realtime = clock == "realtime"
+    worker = InferenceWorker(est, lockstep=not realtime, latency=a.latency)
     goals = np.array([wmap.to_robot(g) for g in DEFAULT_GOALS])
     assist = Assistance(goals, a.threshold, a.slope) if assisted else None
     loop = AssistedLoop(arm, human, Admittance(a.mass, a.damping, a.period), assist, worker, wmap,
                         rate_ticks=a.rate_ticks)
+    misses, worst = 0, 0.0
     try:
         n_max = int(max_time / a.period)
+        t0 = time.perf_counter()
         while not human.done and loop.tick < n_max:
             loop.step()
+            if realtime:  # pace the tick to its slot on the wall clock
+                late = time.perf_counter() - (t0 + loop.tick * a.period)
+                worst = max(worst, late)
+                if late > a.period:
+                    misses += 1
+                elif late < 0.0:
+                    time.sleep(-late)
     finally:
         worker.close()
     log = loop.log.arrays()
@@ -229,7 +268,8 @@ def run_subject(a: AssistConfig, e: ExperimentConfig, subject: Subject, assisted
     last = human.segments[-1]
     final = last.then if last.then is not None else last.target
     res = RunResult(assisted, energy, path, float(log["t"][-1]), segment_starts=loop.segment_starts,
-                    final_error=float(np.linalg.norm(log["x"][-1] - final)))
+                    final_error=float(np.linalg.norm(log["x"][-1] - final)), clock=clock,
+                    deadline_misses=misses, worst_lateness=max(0.0, worst))
     if keep_log:
         res.log = log
         res.samples = np.arange(0, loop.tick, a.rate_ticks)
@@ -254,13 +294,48 @@ def assistance_summary(without: np.ndarray, with_: np.ndarray) -> dict:
             "thesis": {"ci95": [9.3, 15.3], "wilcoxon_p": 1.2e-4, "subjects": 14}}
 
 
+def save_first(first: tuple[RunResult, RunResult], path: str | Path) -> Path:
+    """Subject 0's runs without and with assistance, per-tick logs included, as one npz."""
+    arrays: dict[str, np.ndarray] = {}
+    for tag, r in zip(("without", "with"), first):
+        arrays.update({f"{tag}.log.{k}": v for k, v in r.log.items()})
+        arrays[f"{tag}.samples"] = np.asarray(r.samples, dtype=int)
+        arrays[f"{tag}.segment_starts"] = np.asarray(r.segment_starts, dtype=int)
+        arrays[f"{tag}.scalars"] = np.array([r.energy, r.path, r.duration, r.final_error])
+    np.savez_compressed(path, **arrays)
+    return Path(path)
+
+
+def load_first(path: str | Path) -> tuple[RunResult, RunResult]:
+    """What :func:`save_first` wrote, as the two :class:`RunResult` (for the figures)."""
+    with np.load(path) as z:
+        runs = []
+        for tag in ("without", "with"):
+            e, p, d, f = (float(v) for v in z[f"{tag}.scalars"])
+            log = {k.split(".", 2)[2]: z[k] for k in z.files if k.startswith(f"{tag}.log.")}
+            runs.append(RunResult(tag == "with", e, p, d, log=log, samples=z[f"{tag}.samples"],
+                                  segment_starts=[int(i) for i in z[f"{tag}.segment_starts"]], final_error=f))
+    return runs[0], runs[1]
+
+
+def assist_config_of(summary: dict) -> AssistConfig:
+    """The :class:`AssistConfig` a ``summary.json`` recorded (``summary["assist"]``)."""
+    d = dict(summary["assist"])
+    d["workspace_origin"] = tuple(d["workspace_origin"])
+    return AssistConfig(**d)
+
+
 def run_experiment(scenario: str | Path | None, overrides: list[str], out: str | Path, *, subjects: int | None = None,
-                   models: str | Path | None = None, log=print, plot=None) -> dict:
-    """``teleop intent assist``: every subject with and without assistance; writes summary.json.
+                   models: str | Path | None = None, log=print, plot=None, clock: str = "lockstep") -> dict:
+    """``teleop intent assist`` and ``teleop demo -s sec6_4_assist.toml``: every subject
+    with and without assistance; writes summary.json and subject 0's logs (:func:`save_first`).
 
     ``plot(first, rows, summary, assist_config, beta, out) -> [paths]`` draws the figures
-    (``first``: subject 0's two runs with their logs). Returns the summary.
+    (``first``: subject 0's two runs with their logs). ``clock``: one of :data:`CLOCKS`.
+    Returns the summary.
     """
+    if clock not in CLOCKS:
+        raise ConfigError("--clock", f"must be one of {CLOCKS}, got {clock!r}")
     subjects_n = subjects
     a, e = load_assist_scenario(scenario, list(overrides))
     if subjects_n is not None:
@@ -278,8 +353,8 @@ def run_experiment(scenario: str | Path | None, overrides: list[str], out: str |
     t0 = time.perf_counter()
     rows, first = [], None
     for s in make_subjects(e):
-        r0 = run_subject(a, e, s, False, nets, keep_log=s.index == 0)
-        r1 = run_subject(a, e, s, True, nets, keep_log=s.index == 0)
+        r0 = run_subject(a, e, s, False, nets, keep_log=s.index == 0, clock=clock)
+        r1 = run_subject(a, e, s, True, nets, keep_log=s.index == 0, clock=clock)
         if s.index == 0:
             first = (r0, r1)
         rows.append({"subject": s.index, "grip_stiffness": round(s.stiffness, 2), "grip_damping": round(s.damping, 2),
@@ -288,6 +363,9 @@ def run_experiment(scenario: str | Path | None, overrides: list[str], out: str |
                                  "duration": r0.duration, "final_error": r0.final_error},
                      "with": {"energy": r1.energy, "path": r1.path, "energy_per_length": r1.energy_per_length,
                               "duration": r1.duration, "final_error": r1.final_error}})
+        if clock == "realtime":
+            for tag, r in (("without", r0), ("with", r1)):
+                rows[-1][tag].update(deadline_misses=r.deadline_misses, worst_lateness_s=round(r.worst_lateness, 4))
         log(f"subject {s.index:2d} (K_g {s.stiffness:5.0f}, D_g {s.damping:4.1f}, {s.speed:.2f} m/s): "
             f"{r0.energy_per_length:6.2f} -> {r1.energy_per_length:6.2f} J/m "
             f"({100 * (1 - r1.energy_per_length / r0.energy_per_length):+.1f} %)")
@@ -301,13 +379,16 @@ def run_experiment(scenario: str | Path | None, overrides: list[str], out: str |
 
     bayes_file = bayes_file if bayes_file and bayes_file.is_file() else SHIPPED / "bayes.json"
     beta = json.loads(bayes_file.read_text())["beta"] if bayes_file.is_file() else None
-    summary = {"scenario": str(scenario or DEFAULT_SCENARIO), "assist": {f.name: getattr(a, f.name) for f in fields(a)},
+    summary = {"scenario": str(scenario or DEFAULT_SCENARIO), "clock": clock, "assist": {f.name: getattr(a, f.name) for f in fields(a)},
                "experiment": {f.name: getattr(e, f.name) for f in fields(e)}, "assistance": summ,
-               "seconds": round(time.perf_counter() - t0, 1)}
+               "bayes_beta": beta, "seconds": round(time.perf_counter() - t0, 1)}
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    save_first(first, out / FIRST_LOGS)
     paths = plot(first, rows, summ, a, beta, out) if plot is not None else []
+    ci, pw = summ["ci95"], summ["wilcoxon_p"]
     log(f"energy per unit length reduction: mean {summ['mean_reduction_percent']:.1f} %, ci95 "
-        f"[{summ['ci95'][0]:.1f}, {summ['ci95'][1]:.1f}] %, Wilcoxon p = {summ['wilcoxon_p']:.2g} "
+        + ("n/a" if ci[0] is None else f"[{ci[0]:.1f}, {ci[1]:.1f}] %")
+        + ", Wilcoxon p = " + ("n/a" if pw is None else f"{pw:.2g}") + " "
         f"over {summ['subjects']} subjects (thesis: [9.3, 15.3] %, p = 1.2e-4, 14 subjects)")
-    log(f"wrote {out}/summary.json" + "".join(f", {p.name}" for p in paths))
+    log(f"wrote {out}/summary.json, {FIRST_LOGS}" + "".join(f", {p.name}" for p in paths))
     return summary
