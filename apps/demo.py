@@ -315,7 +315,27 @@ def _run(args: argparse.Namespace) -> int:
     if rc_m != 0 or rc_s != 0:
         print(f"teleop demo: station failed (master {rc_m}, slave {rc_s}):\n{text}", file=sys.stderr)
         return 1
+    assisted = scenario.master.assist.active and scenario.master.assist.enabled
+    if assisted:  # the same run without the assistance, for the comparison (chapter 6)
+        from teleop.summary import BASELINE_DIR
+
+        print(f"teleop demo: again without the assistance -> {out / BASELINE_DIR}/", flush=True)
+        base = overrides + ["master.assist.enabled=false"]  # later overrides win: a fresh port below
+        base += loopback_overrides(free_port(), f"teleop/demo-{uuid.uuid4().hex[:8]}")
+        rc_m, rc_s, text = run_pair(args.scenario, base, out / BASELINE_DIR,
+                                    timeout_s=scenario.scenario.duration * 3 + 60)
+        if rc_m != 0 or rc_s != 0:
+            print(f"teleop demo: station failed without the assistance (master {rc_m}, slave {rc_s}):\n{text}",
+                  file=sys.stderr)
+            return 1
     s = summarize_run(scenario, out)
+    if assisted:
+        import json
+
+        from teleop.summary import BASELINE_DIR, teleop_assistance_summary
+
+        s["assistance"] = teleop_assistance_summary(scenario, out, out / BASELINE_DIR)
+        (out / "summary.json").write_text(json.dumps(s, indent=2))
     if not args.no_plot:
         from teleop.plot import plot_logs
 
@@ -351,6 +371,11 @@ def _run(args: argparse.Namespace) -> int:
               f"states {' -> '.join(v['states_visited'])}, goal reached {v['goal_reached']}"
               + ("" if v["time_to_goal_s"] is None else f" at {v['time_to_goal_s']:.2f} s")
               + f", velocity tracking RMS {v['tracking_rms'] * 1e3:.1f} mm/s")
+    if "assistance" in s:
+        a = s["assistance"]
+        print(f"  assistance at the master: operator energy per path length {a['without']['energy_per_length']:.3f} "
+              f"-> {a['with']['energy_per_length']:.3f} J/m ({a['reduction_percent']:+.1f} %), "
+              f"max |F_a| {a.get('max_assist_force', 0.0):.2f} N")
     statuses = _arm_statuses(out)
     if statuses:
         print("  MPSMC tick statuses: " + "; ".join(f"{role} {c}" for role, c in statuses.items()))

@@ -11,7 +11,11 @@ from teleop.common.analysis.metrics import run_metrics
 from teleop.common.runtime.mcaplog import read_arrays
 from teleop.common.scenario.config import Scenario
 
-__all__ = ["delay_stats", "fixture_summary", "summarize_run", "vision_summary"]
+__all__ = ["BASELINE_DIR", "delay_stats", "fixture_summary", "operator_energy", "summarize_run",
+           "teleop_assistance_summary", "vision_summary"]
+
+#: where ``teleop demo`` puts the comparison run without the assistance of ``[master.assist]``
+BASELINE_DIR = "without_assist"
 
 
 def delay_stats(rx: dict[str, np.ndarray]) -> dict[str, Any]:
@@ -116,6 +120,43 @@ def _time_base(reports: dict[str, Any]) -> dict[str, Any]:
             "rtt_s": tb["rtt_ns"] * 1e-9, "exchanges": tb["exchanges"],
             "start_unix_ns": tb["start_ns"], "offset": "slave clock - master clock",
             "log_time": "Unix epoch ns" if reports["slave"].get("clock") == "realtime" else "run time"}
+
+
+def operator_energy(state: dict[str, np.ndarray], dt: float) -> dict[str, float]:
+    """The operator's expended energy on the master: the positive work of F_h on x_m'
+    [J], the master's path length [m] and their ratio [J/m] (as Sec. 6.4 measures the
+    hands-on subjects)."""
+    F, v = np.asarray(state["F_h"], dtype=float), np.asarray(state["v_m"], dtype=float)
+    F, v = F.reshape(len(F), -1), v.reshape(len(v), -1)
+    energy = float(np.clip(np.sum(F * v, axis=1), 0.0, None).sum() * dt)
+    path = float(np.linalg.norm(v, axis=1).sum() * dt)
+    return {"energy": energy, "path": path, "energy_per_length": energy / max(path, 1e-12)}
+
+
+def teleop_assistance_summary(scenario: Scenario, with_dir: str | Path, without_dir: str | Path) -> dict[str, Any]:
+    """``assistance`` of summary.json for a teleoperation run with ``[master.assist]``: the
+    operator's energy per unit path length with and without the assistance (the second
+    run has ``master.assist.enabled = false``), the reduction [%], and what the estimator did."""
+    dt = scenario.master.period_ns * 1e-9
+    runs = {}
+    for tag, d in (("with", with_dir), ("without", without_dir)):
+        m = read_arrays(Path(d) / "master.mcap", ["/master/state", "/master/assist"])
+        runs[tag] = (operator_energy(m["/master/state"], dt), m.get("/master/assist", {}))
+    (e1, a1), (e0, _) = runs["with"], runs["without"]
+    out: dict[str, Any] = {"kind": "teleoperation master", "with": e1, "without": e0,
+                           "reduction_percent": round(100.0 * (1.0 - e1["energy_per_length"] / e0["energy_per_length"]), 3),
+                           "energy_per_length_unit": "J/m (positive work of the operator's force on the master "
+                                                     "over the master's path length)",
+                           "goals_slave": [list(g) for g in scenario.master.assist.goals],
+                           "without_run": str(Path(without_dir))}
+    if a1:
+        goal, est = np.asarray(a1["goal"]), np.asarray(a1["estimated"], dtype=bool)
+        F_a = np.asarray(a1["F_a"], dtype=float)
+        out["estimated_goal_fraction"] = {f"G{g}": round(float(np.mean(goal[est] == g)), 4)
+                                          for g in range(len(scenario.master.assist.goals) + 1)} if est.any() else {}
+        out["max_assist_force"] = float(np.linalg.norm(F_a, axis=1).max()) if F_a.size else 0.0
+        out["mean_alpha"] = float(np.mean(np.asarray(a1["alpha"])[est])) if est.any() else 0.0
+    return out
 
 
 def summarize_run(scenario: Scenario, out_dir: str | Path) -> dict[str, Any]:

@@ -9,6 +9,10 @@ The ideal master is the impedance its local controller enforces,
 integrated per axis by semi-implicit Euler with ``substep`` sub-steps; F_e^d is held
 over the control period and the (smooth) operator reference interpolated linearly
 between its values at both ends of the period.
+
+With ``[master.assist]`` the master also renders the intent-based assistance force F_a
+of :mod:`teleop.master.assist` (chapter 6), held over the period, on the right-hand side,
+and logs it on ``/master/assist``.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ from teleop.common.runtime.registry import register_station_factory
 from teleop.common.scenario.config import Scenario
 from teleop.common.stations.base import MasterStation, build_station
 from teleop.master.arm import ArmMaster
+from teleop.master.assist import ASSIST_FIELDS, MasterAssist
 from teleop.master.operator import make_reference
 
 __all__ = ["IdealMaster", "MASTER_STATIONS", "make_master_station"]
@@ -32,7 +37,7 @@ class IdealMaster(MasterStation):
     #: the ideal station has no ``[master.options]``; junk there is refused, not ignored
     takes_options = False
 
-    def __init__(self, scenario: Scenario) -> None:
+    def __init__(self, scenario: Scenario, assist: MasterAssist | None = None) -> None:
         imp, op = scenario.impedance, scenario.master.operator
         self.dof = scenario.scenario.dof
         self.Mm, self.Dm, self.Km, self.kf = imp.Mm, imp.Dm, imp.Km, imp.kf
@@ -45,10 +50,24 @@ class IdealMaster(MasterStation):
         self.F_ed = [0.0] * self.dof
         self.x_r = [0.0] * self.dof
         self.t = 0.0
+        #: the assistance of ``[master.assist]`` (chapter 6), or None
+        self.assist = assist if assist is not None else (
+            MasterAssist.from_scenario(scenario) if scenario.master.assist.active else None)
+        self.F_a = [0.0] * self.dof
+        if self.assist is not None:
+            self.extra_topics = {"/master/assist": ASSIST_FIELDS}
+
+    def extra_records(self) -> list[tuple[str, dict[str, Any]]]:
+        return [] if self.assist is None else [("/master/assist", self.assist.record(self.t, np.array(self.x)))]
+
+    def close(self) -> None:
+        if self.assist is not None:
+            self.assist.close()
 
     def __repr__(self) -> str:
         return (f"IdealMaster(dof={self.dof}, Mm={self.Mm}, Dm={self.Dm}, Km={self.Km}, "
-                f"kf={self.kf}, grip=(K={self.Kh}, D={self.Dh}, M={self.Mh}), {self.reference!r})")
+                f"kf={self.kf}, grip=(K={self.Kh}, D={self.Dh}, M={self.Mh}), {self.reference!r}"
+                + ("" if self.assist is None else f", {self.assist!r}") + ")")
 
     def view(self) -> MasterView:
         return MasterView(np.array(self.x), np.array(self.v), np.array(self.F_h), np.array(self.F_ed))
@@ -59,9 +78,11 @@ class IdealMaster(MasterStation):
         m_tot = self.Mm + self.Mh
         Kh, Dh, Mh, Dm, Km = self.Kh, self.Dh, self.Mh, self.Dm, self.Km
         ref = self.reference.axis
+        if self.assist is not None:
+            self.F_a = list(self.assist.force(round(t / dt), np.array(self.x), np.array(self.v), np.array(self.F_h)))
         for k in range(self.dof):
             x, v = self.x[k], self.v[k]
-            fb = self.kf * float(F_ed[k])
+            fb = self.kf * float(F_ed[k]) - self.F_a[k]  # the assistance pushes (its sign is F_h's)
             a = 0.0
             grip = 0.0
             # The operator's reference is smooth (minimum jerk): evaluated at both ends

@@ -31,6 +31,9 @@ file (each uses its part). Its tables and keys, with units and defaults (the def
     max_force = 0.0          # haptic device limit: the rendered force is clamped to it [N]
                              # (0: derived, 20 N here; teleop.common.scenario.safety)
     # [master.options]       # station-kind specific keys (teleop.common.stations.arm)
+    # [master.assist]        # intent estimation and assistance at the master (chapter 6,
+                             # AssistanceConfig below, teleop.master.assist): goals = the
+                             # G1..G3 in the slave workspace [m]; off without goals
     # [[slave.fixtures]]     # virtual fixtures of the "position" slave (chapter 2,
                              # teleop.common.control.fixtures)
     [master.operator]        # operator: position regulator with grip impedance
@@ -113,6 +116,7 @@ from teleop.common.errors import ConfigError
 from teleop.common.validate import boolean, number
 
 __all__ = [
+    "AssistanceConfig",
     "ChannelConfig",
     "DirectionConfig",
     "EnvironmentConfig",
@@ -199,6 +203,39 @@ class EnvironmentConfig:
 
 
 @dataclass(frozen=True)
+class AssistanceConfig:
+    """``[master.assist]``: the operator's intent estimated from the master's motion and the
+    assistance (6.9)-(6.13) rendered by the master (thesis Sec. 6.3 at a teleoperation
+    master; :mod:`teleop.master.assist`). Off while ``goals`` is empty; ``enabled = false``
+    runs and logs the networks but renders nothing (the comparison run).
+
+    ``goals`` are G1..G3 in the slave workspace [m] (the slave's positions are k_p times
+    the master's, (4.12)); the networks' unit cube is mapped onto that workspace by the
+    scale and offset that fit the networks' own goals to them best (at most
+    ``goal_tolerance`` off, else a ConfigError).
+    """
+
+    enabled: bool = True
+    #: G1..G3 in the slave workspace [m], three rows of three
+    goals: tuple[tuple[float, ...], ...] = field(default=(), metadata={"lo": -10.0, "hi": 10.0})
+    goal_tolerance: float = _f(0.01, lo=0.0, hi=1.0, doc="largest misfit of a goal to the networks' layout [m]")
+    threshold: float = _f(0.6, lo=0.0, lo_open=True, hi=1.0, doc="least probability of the best goal for (6.10)")
+    slope: float = _f(3.0, lo=1e-6, hi=1e4, doc="k of the logistic (6.11) [1/s]")
+    network_rate: float = _f(5.0, lo=0.01, hi=1000.0, doc="rate of the networks [Hz]; divides the master rate")
+    latency: int = field(default=10, metadata={"lo": 0, "hi": 1_000_000})  #: lockstep: ticks to an estimate
+    classifier: Literal["lstm", "srn"] = "lstm"
+    models: str = ""  #: folder of trained models ("": the shipped ones), relative to the scenario
+    max_force: float = _f(10.0, lo=0.0, hi=1e4, doc="bound of the assistance force [N]")
+    accel_limit: float = _f(5.0, lo=1e-3, hi=1e4, doc="rate limit of the assistance velocity [m/s^2]")
+    rest_speed: float = _f(0.01, lo=0.0, hi=100.0, doc="below it the master is at rest [m/s, slave units]")
+
+    @property
+    def active(self) -> bool:
+        """The networks run (``goals`` given); they assist only if also ``enabled``."""
+        return bool(self.goals)
+
+
+@dataclass(frozen=True)
 class StationConfig:
     """``[master]`` / ``[slave]``: station kind, control rate and plant sub-step."""
 
@@ -214,6 +251,8 @@ class StationConfig:
     #: virtual fixtures (``[[slave.fixtures]]``, read by the ``position`` slave; see
     #: :mod:`teleop.common.control.fixtures`)
     fixtures: tuple[Mapping[str, Any], ...] = ()
+    #: ``[master.assist]``: intent-based assistance at the master (chapter 6)
+    assist: AssistanceConfig = field(default_factory=AssistanceConfig)
 
     @property
     def period_ns(self) -> int:
@@ -525,6 +564,7 @@ def _cross_checks(sc: Scenario) -> None:
     if sc.slave.environment.kind == "wall" and sc.slave.environment.axis >= sc.scenario.dof:
         raise ConfigError("slave.environment.axis",
                           f"axis {sc.slave.environment.axis} >= dof {sc.scenario.dof}")
+    _assist_checks(sc)
     op = sc.master.operator
     if op.script == "waypoints":
         if len(op.waypoints) < 1:
@@ -543,6 +583,34 @@ def _cross_checks(sc: Scenario) -> None:
                     raise ConfigError(f"master.operator.waypoints[{i}][{j}]",
                                       f"|{x:g}| m is beyond the {lim:g} m any scenario coordinate may reach")
             prev = row[0]
+
+
+def _assist_checks(sc: Scenario) -> None:
+    """``[master.assist]`` across tables (the goals' fit to the networks is the station's)."""
+    if sc.slave.assist != AssistanceConfig():
+        raise ConfigError("slave.assist", "the intent-based assistance is at the master only ([master.assist])")
+    a = sc.master.assist
+    if not a.goals:
+        if dataclasses.replace(a, enabled=True) != AssistanceConfig():
+            raise ConfigError("master.assist.goals", "[master.assist] needs goals = [[x, y, z], ...] "
+                                                     "(G1..G3 in the slave workspace [m])")
+        return
+    if len(a.goals) != 3:
+        raise ConfigError("master.assist.goals", f"needs the 3 goals G1..G3 the networks know, got {len(a.goals)}")
+    for i, g in enumerate(a.goals):
+        if len(g) != 3:
+            raise ConfigError(f"master.assist.goals[{i}]", f"needs x, y, z [m], got {len(g)} numbers")
+    if sc.scenario.dof != 3:
+        raise ConfigError("master.assist", f"needs scenario.dof = 3 (the networks see 3-D motion), got {sc.scenario.dof}")
+    if sc.master.kind != "ideal":
+        raise ConfigError("master.assist", f"only the 'ideal' master renders the assistance, not {sc.master.kind!r}")
+    ticks = sc.master.rate / a.network_rate
+    if abs(ticks - round(ticks)) > 1e-9 or round(ticks) < 1:
+        raise ConfigError("master.assist.network_rate",
+                          f"{a.network_rate:g} Hz does not divide the master rate {sc.master.rate} Hz")
+    if a.latency >= round(ticks):
+        raise ConfigError("master.assist.latency",
+                          f"{a.latency} ticks is not less than one network period ({round(ticks)} master ticks)")
 
 
 def parse_override(text: str) -> tuple[list[str], Any]:
