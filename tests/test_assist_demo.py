@@ -1,0 +1,159 @@
+"""Chapter 6 through ``teleop demo``: the hands-on experiment file, and the intent-based
+assistance at a teleoperation master (``[master.assist]``), lockstep."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from teleop.common.errors import ConfigError
+from teleop.common.intent.models_stub import FixedEstimate
+from teleop.common.runtime.scenario import load_scenario
+from teleop.common.scenario.config import read_scenario
+from teleop.master.assist import MasterAssist, fit_workspace
+from teleop.master.station import IdealMaster
+
+ROOT = Path(__file__).resolve().parents[1]
+HANDS_ON = ROOT / "deploy" / "scenarios" / "sec6_4_assist.toml"
+TELEOP = ROOT / "deploy" / "scenarios" / "sec6_4_teleop_assist.toml"
+
+
+def run_cli(*args: str, timeout: float = 180) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "teleop", *args], capture_output=True, text=True, timeout=timeout)
+
+
+def test_demo_runs_the_hands_on_experiment_and_plot_redraws_its_figures(tmp_path: Path) -> None:
+    out = tmp_path / "assist"
+    p = run_cli("demo", "-s", str(HANDS_ON), "--no-plot", "--out", str(out), "--set", "experiment.subjects=3",
+                "--set", 'experiment.sequence=["G1", "N1"]')
+    assert p.returncode == 0, p.stderr
+    assert "energy per unit length reduction" in p.stdout and "lockstep" in p.stdout
+    s = json.loads((out / "summary.json").read_text())
+    a = s["assistance"]
+    assert s["clock"] == "lockstep" and a["subjects"] == 3 and len(a["per_subject"]) == 3
+    for row in a["per_subject"]:
+        for tag in ("with", "without"):
+            assert row[tag]["energy_per_length"] > 0 and row[tag]["path"] > 0.1
+    w0 = np.array([r["without"]["energy_per_length"] for r in a["per_subject"]])
+    w1 = np.array([r["with"]["energy_per_length"] for r in a["per_subject"]])
+    assert a["reduction_percent"] == pytest.approx(list(100 * (1 - w1 / w0)), abs=1e-3)
+    assert a["ci95"][0] < a["mean_reduction_percent"] < a["ci95"][1] and 0 < a["wilcoxon_p"] <= 1
+    assert not list(out.glob("*.png"))  # --no-plot
+    p = run_cli("plot", str(out))
+    assert p.returncode == 0, p.stderr
+    assert sorted(f.name for f in out.glob("fig6_1[123]_*.png")) == [
+        "fig6_11_velocity.png", "fig6_12_probabilities.png", "fig6_13_energy.png"]
+
+
+def _scenario(*overrides: str):
+    # the operator reaches two thirds of the way to G1 and then pulls back towards the start
+    wp = "[[0, 0, 0, 0], [0.2, 0, 0, 0], [1.2, -0.08, -0.053, -0.067], [1.5, -0.08, -0.053, -0.067], [2.3, 0, 0, 0], [3, 0, 0, 0]]"
+    return load_scenario(str(TELEOP), [f"master.operator.waypoints={wp}", "scenario.duration=3.0", *overrides])
+
+
+def _run(master: IdealMaster, seconds: float) -> dict[str, np.ndarray]:
+    dt = 1e-3
+    rows: dict[str, list] = {"x": [], "F_h": [], "v_a": [], "F_a": [], "alpha": [], "goal": []}
+    for k in range(round(seconds / dt)):
+        master.step(k * dt, dt, np.zeros(3))
+        rec = master.record()
+        rows["x"].append(rec["x_m"])
+        rows["F_h"].append(rec["F_h"])
+        extra = dict(master.extra_records()).get("/master/assist")
+        if extra is not None:
+            for key in ("v_a", "F_a", "alpha", "goal"):
+                rows[key].append(extra[key])
+    master.close()
+    return {k: np.array(v) for k, v in rows.items()}
+
+
+def test_confident_goal_pulls_the_master_and_pulling_away_makes_it_vanish() -> None:
+    sc = _scenario()
+    g1 = np.array(sc.master.assist.goals[0]) / sc.impedance.kp
+    sure = np.array([0.02, 0.94, 0.02, 0.02])  # G1, well above the threshold, all along
+    assisted = _run(IdealMaster(sc, assist=MasterAssist.from_scenario(sc, estimator=FixedEstimate(sure))), 3.0)
+    off = _scenario("master.assist.enabled=false")  # the same estimates, nothing rendered
+    plain = _run(IdealMaster(off, assist=MasterAssist.from_scenario(off, estimator=FixedEstimate(sure))), 3.0)
+    assert np.all(plain["F_a"] == 0.0)
+    x, F_a, v_a = assisted["x"], assisted["F_a"], assisted["v_a"]
+    # The approach: the assistance velocity (6.9) points at G1 (its force too, but for the
+    # rate-limited braking term Mm x''_a), and the master leads its unassisted twin.
+    approach = slice(400, 1200)
+    to_goal = g1 - x[approach]
+    on = np.linalg.norm(v_a[approach], axis=1) > 1e-4
+    assert on.mean() > 0.9 and np.all(np.einsum("ij,ij->i", v_a[approach], to_goal)[on] > 0)
+    assert np.mean(np.einsum("ij,ij->i", F_a[approach], to_goal)) > 0
+    k = 1000
+    assert np.linalg.norm(x[k] - g1) < np.linalg.norm(plain["x"][k] - g1) - 0.002
+    # The operator needs less force along the reach with the assistance.
+    n = (g1 / np.linalg.norm(g1))
+    assert np.mean(assisted["F_h"][approach] @ n) < 0.8 * np.mean(plain["F_h"][approach] @ n)
+    # Pulling away (the reference goes back from 1.5 s): (6.10) zeroes x'_max, the
+    # assistance vanishes although G1 stays confident (alpha high, goal 1).
+    away = slice(1700, 2300)
+    assert np.all(assisted["goal"][away] == 1) and np.all(assisted["alpha"][away] > 0.5)
+    assert np.all(v_a[away] == 0.0) and np.all(F_a[away] == 0.0)
+    assert np.linalg.norm(v_a[1100]) > 0.0  # it was not zero before
+
+
+def test_lockstep_master_assist_is_reproducible_with_the_networks() -> None:
+    """The shipped networks on their thread: the first estimate is used exactly `latency`
+    ticks after its sample, and two lockstep runs give identical assistance."""
+    sc = _scenario("scenario.duration=1.5")
+    runs = []
+    for _ in range(2):
+        m = IdealMaster(sc)
+        rows = []
+        for k in range(1500):
+            m.step(k * 1e-3, 1e-3, np.zeros(3))
+            rows.append(dict(m.extra_records())["/master/assist"])
+        m.close()
+        runs.append(rows)
+    est = [r["estimated"] for r in runs[0]]
+    assert est.index(True) == sc.master.assist.latency
+    for key in ("F_a", "p", "alpha", "x_pred"):
+        assert [r[key] for r in runs[0]] == [r[key] for r in runs[1]]
+    assert max(max(r["p"]) for r in runs[0]) > 0.0
+
+
+@pytest.mark.parametrize("override, key", [
+    ("master.assist.treshold=0.5", "master.assist.treshold"),
+    ("master.assist.threshold=1.5", "master.assist.threshold"),
+    ("master.assist.network_rate=7.0", "master.assist.network_rate"),
+    ("master.assist.goals=[[0, 0, 0], [0.1, 0, 0]]", "master.assist.goals"),
+    ("slave.assist.threshold=0.5", "slave.assist"),
+    ("scenario.dof=2", "master.assist"),
+])
+def test_bad_master_assist_is_a_config_error(override: str, key: str) -> None:
+    overrides = [override]
+    if override == "scenario.dof=2":  # keep the waypoints right so that the assist check is what fails
+        overrides.append("master.operator.waypoints=[[0, 0, 0]]")
+    with pytest.raises(ConfigError) as e:
+        read_scenario(TELEOP, overrides)
+    assert e.value.key == key
+
+
+def test_bad_master_assist_fails_before_anything_starts(tmp_path: Path) -> None:
+    out = tmp_path / "bad"
+    p = run_cli("demo", "-s", str(TELEOP), "--clock", "lockstep", "--out", str(out),
+                "--set", "master.assist.treshold=0.5", timeout=60)
+    assert p.returncode == 2 and "master.assist.treshold" in p.stderr
+    assert not (out / "master.mcap").exists()
+    # goals not laid out like the networks' own: refused by the station, still before start
+    p = run_cli("demo", "-s", str(TELEOP), "--clock", "lockstep", "--out", str(out),
+                "--set", "master.assist.goals=[[0, 0, 0], [0.1, 0, 0], [0, 0.1, 0]]", timeout=60)
+    assert p.returncode == 2 and "master.assist.goals" in p.stderr and "nearest such layout" in p.stderr
+    assert not (out / "master.mcap").exists()
+
+
+def test_workspace_fit_recovers_a_scaled_shifted_cube() -> None:
+    from teleop.common.intent.data import DEFAULT_GOALS
+
+    G = np.array(DEFAULT_GOALS)
+    wmap, misfit = fit_workspace(np.array([-0.1, 0.2, 0.05]) + 0.3 * G)
+    assert wmap.size == pytest.approx(0.3) and np.allclose(wmap.origin, [-0.1, 0.2, 0.05]) and misfit < 1e-12
