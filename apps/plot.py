@@ -361,7 +361,9 @@ def _plot(paths: Sequence[str | Path], out: str | Path | None = None, *, axis: i
     slave with fixtures (chapter 2) ``<stem>_fixtures.png`` with Figs. 2.4-2.6
     (:mod:`teleop.plot_fixtures`); for a ``dual_arm`` slave (chapter 5)
     ``<stem>_vision.png`` (Fig. 5.8) and the camera view as ``<stem>_frames/*.png`` and
-    ``camera.gif`` there (Figs. 5.6-5.7, :mod:`teleop.plot_vision`)."""
+    ``camera.gif`` there (Figs. 5.6-5.7, :mod:`teleop.plot_vision`); for a master with
+    ``[master.assist]`` (chapter 6) ``<stem>_assist.png`` (:mod:`teleop.plot_assist`)."""
+    from teleop.plot_assist import build_assist_figure, has_assist
     from teleop.plot_fixtures import build_fixture_figure, has_fixtures
     from teleop.plot_vision import build_vision_figure, has_vision, write_camera_frames
 
@@ -391,6 +393,14 @@ def _plot(paths: Sequence[str | Path], out: str | Path | None = None, *, axis: i
         fig3.savefig(extra, dpi=dpi)
         written.append(extra)
         written += write_camera_frames(vis, target.with_name(f"{target.stem}_frames"))
+    assisted = next((log for log in logs if log.role == "master" and has_assist(log)), None)
+    if assisted is not None:
+        extra = target.with_name(f"{target.stem}_assist{target.suffix}")
+        fig4 = build_assist_figure(assisted)
+        if tmin is not None or tmax is not None:
+            fig4.axes[-1].set_xlim(tmin, tmax)
+        fig4.savefig(extra, dpi=dpi)
+        written.append(extra)
     return written
 
 

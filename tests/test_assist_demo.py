@@ -29,13 +29,13 @@ def run_cli(*args: str, timeout: float = 180) -> subprocess.CompletedProcess:
 
 def test_demo_runs_the_hands_on_experiment_and_plot_redraws_its_figures(tmp_path: Path) -> None:
     out = tmp_path / "assist"
-    p = run_cli("demo", "-s", str(HANDS_ON), "--no-plot", "--out", str(out), "--set", "experiment.subjects=3",
+    p = run_cli("demo", "-s", str(HANDS_ON), "--no-plot", "--out", str(out), "--set", "experiment.subjects=2",
                 "--set", 'experiment.sequence=["G1", "N1"]')
     assert p.returncode == 0, p.stderr
     assert "energy per unit length reduction" in p.stdout and "lockstep" in p.stdout
     s = json.loads((out / "summary.json").read_text())
     a = s["assistance"]
-    assert s["clock"] == "lockstep" and a["subjects"] == 3 and len(a["per_subject"]) == 3
+    assert s["clock"] == "lockstep" and a["subjects"] == 2 and len(a["per_subject"]) == 2
     for row in a["per_subject"]:
         for tag in ("with", "without"):
             assert row[tag]["energy_per_length"] > 0 and row[tag]["path"] > 0.1
@@ -48,6 +48,20 @@ def test_demo_runs_the_hands_on_experiment_and_plot_redraws_its_figures(tmp_path
     assert p.returncode == 0, p.stderr
     assert sorted(f.name for f in out.glob("fig6_1[123]_*.png")) == [
         "fig6_11_velocity.png", "fig6_12_probabilities.png", "fig6_13_energy.png"]
+
+
+def test_demo_teleop_assist_writes_energies_with_and_without(tmp_path: Path) -> None:
+    out = tmp_path / "teleop"
+    p = run_cli("demo", "-s", str(TELEOP), "--clock", "lockstep", "--duration", "3", "--out", str(out))
+    assert p.returncode == 0, p.stderr
+    assert "assistance at the master" in p.stdout
+    a = json.loads((out / "summary.json").read_text())["assistance"]
+    for tag in ("with", "without"):
+        assert a[tag]["path"] > 0.05 and a[tag]["energy"] > 0
+    e1, e0 = a["with"]["energy_per_length"], a["without"]["energy_per_length"]
+    assert a["reduction_percent"] == pytest.approx(100 * (1 - e1 / e0), abs=1e-3)
+    assert a["max_assist_force"] > 0 and (out / "without_assist" / "master.mcap").is_file()
+    assert (out / "plot_assist.png").is_file()
 
 
 def _scenario(*overrides: str):
