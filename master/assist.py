@@ -19,6 +19,7 @@ bounded by ``max_force``.
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 from typing import Any
 
@@ -26,7 +27,7 @@ import numpy as np
 from teleop.common.errors import ConfigError
 from teleop.common.intent.assist import Assistance, AssistanceState, WorkspaceMap, arbitration
 from teleop.common.intent.data import DEFAULT_GOALS
-from teleop.common.intent.worker import InferenceWorker
+from teleop.common.intent.worker import InferenceWorker, ProcessInferenceWorker
 from teleop.common.scenario.config import AssistanceConfig, Scenario
 
 __all__ = ["ASSIST_FIELDS", "MasterAssist", "fit_workspace"]
@@ -58,8 +59,9 @@ class MasterAssist:
         kp: position scaling (slave = kp x master).
         Mm, Dm: the master impedance (4.5) rendering the assistance.
         lockstep: estimates exactly ``cfg.latency`` ticks after their sample (else: the newest).
-        estimator: ``step(pos, vel)``/``reset()`` in the networks' units (default: the
-            models of ``cfg.models``, else the shipped ones).
+        estimator: ``step(pos, vel)``/``reset()`` in the networks' units, on a thread
+            (default: the models of ``cfg.models``, else the shipped ones, on a thread or
+            a process as ``cfg.worker`` says).
         base_dir: folder a relative ``models`` is taken from.
     """
 
@@ -83,10 +85,16 @@ class MasterAssist:
             if cfg.models:
                 models = Path(cfg.models) if Path(cfg.models).is_absolute() else Path(base_dir) / cfg.models
             try:
-                estimator = make_estimator(models, cfg.classifier)
+                estimator = make_estimator(models, cfg.classifier)  # here too: a bad folder fails now
             except ConfigError as exc:
                 raise ConfigError("master.assist.models", str(exc)) from exc
-        self.worker = InferenceWorker(estimator, lockstep=lockstep, latency=cfg.latency)
+            if cfg.worker == "process":
+                estimator = None
+                factory = functools.partial(make_estimator, models, cfg.classifier)
+        if estimator is None:
+            self.worker: Any = ProcessInferenceWorker(factory, lockstep=lockstep, latency=cfg.latency)
+        else:
+            self.worker = InferenceWorker(estimator, lockstep=lockstep, latency=cfg.latency)
         self.v_a = np.zeros(3)
         self.F_a = np.zeros(3)
         self._rest = 3  # start at rest: the first motion starts fresh networks

@@ -116,11 +116,12 @@ def test_confident_goal_pulls_the_master_and_pulling_away_makes_it_vanish() -> N
 
 
 def test_lockstep_master_assist_is_reproducible_with_the_networks() -> None:
-    """The shipped networks on their thread: the first estimate is used exactly `latency`
-    ticks after its sample, and two lockstep runs give identical assistance."""
-    sc = _scenario("scenario.duration=1.5")
+    """The shipped networks off the control thread: the first estimate is used exactly
+    `latency` ticks after its sample, and lockstep runs give identical assistance whether
+    the networks run on a thread or in a process of their own."""
     runs = []
-    for _ in range(2):
+    for worker in ("thread", "process"):
+        sc = _scenario("scenario.duration=1.5", f'master.assist.worker="{worker}"')
         m = IdealMaster(sc)
         rows = []
         for k in range(1500):

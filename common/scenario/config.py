@@ -225,6 +225,9 @@ class AssistanceConfig:
     latency: int = field(default=10, metadata={"lo": 0, "hi": 1_000_000})  #: lockstep: ticks to an estimate
     classifier: Literal["lstm", "srn"] = "lstm"
     models: str = ""  #: folder of trained models ("": the shipped ones), relative to the scenario
+    #: where the networks run off the control thread: a thread, or a process of their own
+    #: (which does not share the interpreter lock with the 1 kHz loop)
+    worker: Literal["thread", "process"] = "thread"
     max_force: float = _f(10.0, lo=0.0, hi=1e4, doc="bound of the assistance force [N]")
     accel_limit: float = _f(5.0, lo=1e-3, hi=1e4, doc="rate limit of the assistance velocity [m/s^2]")
     rest_speed: float = _f(0.01, lo=0.0, hi=100.0, doc="below it the master is at rest [m/s, slave units]")
