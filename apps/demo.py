@@ -234,7 +234,7 @@ def run(args: argparse.Namespace) -> int:
 def _run_hands_on(args: argparse.Namespace) -> int:
     """The Sec. 6.4 hands-on experiment (``[assist]``/``[experiment]`` file)."""
     from teleop.common.intent._torch import require_torch
-    from teleop.common.stations.hands_on_experiment import run_experiment
+    from teleop.common.stations.hands_on_experiment import load_assist_scenario, run_experiment
 
     clock = args.clock or "lockstep"
     from teleop.common.errors import ConfigError
@@ -247,6 +247,7 @@ def _run_hands_on(args: argparse.Namespace) -> int:
             raise ConfigError("--duration", "a hands-on experiment lasts its sequence; shorten it with "
                                             "--set experiment.subjects=N or experiment.sequence=[...]")
         require_torch()
+        load_assist_scenario(args.scenario, list(args.overrides))  # every mistake before anything runs
         plot = None
         if not args.no_plot:
             from teleop.intent_plots import plot_experiment as plot

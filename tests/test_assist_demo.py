@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from teleop.cli import main as cli_main
 from teleop.common.errors import ConfigError
 from teleop.common.intent.models_stub import FixedEstimate
 from teleop.common.runtime.scenario import load_scenario
@@ -44,15 +45,14 @@ def test_demo_runs_the_hands_on_experiment_and_plot_redraws_its_figures(tmp_path
     assert a["reduction_percent"] == pytest.approx(list(100 * (1 - w1 / w0)), abs=1e-3)
     assert a["ci95"][0] < a["mean_reduction_percent"] < a["ci95"][1] and 0 < a["wilcoxon_p"] <= 1
     assert not list(out.glob("*.png"))  # --no-plot
-    p = run_cli("plot", str(out))
-    assert p.returncode == 0, p.stderr
+    assert cli_main(["plot", str(out)]) == 0  # `teleop plot DIR`, in this process
     assert sorted(f.name for f in out.glob("fig6_1[123]_*.png")) == [
         "fig6_11_velocity.png", "fig6_12_probabilities.png", "fig6_13_energy.png"]
 
 
 def test_demo_teleop_assist_writes_energies_with_and_without(tmp_path: Path) -> None:
     out = tmp_path / "teleop"
-    p = run_cli("demo", "-s", str(TELEOP), "--clock", "lockstep", "--duration", "3", "--out", str(out))
+    p = run_cli("demo", "-s", str(TELEOP), "--clock", "lockstep", "--duration", "3", "--no-plot", "--out", str(out))
     assert p.returncode == 0, p.stderr
     assert "assistance at the master" in p.stdout
     a = json.loads((out / "summary.json").read_text())["assistance"]
@@ -61,6 +61,7 @@ def test_demo_teleop_assist_writes_energies_with_and_without(tmp_path: Path) -> 
     e1, e0 = a["with"]["energy_per_length"], a["without"]["energy_per_length"]
     assert a["reduction_percent"] == pytest.approx(100 * (1 - e1 / e0), abs=1e-3)
     assert a["max_assist_force"] > 0 and (out / "without_assist" / "master.mcap").is_file()
+    assert cli_main(["plot", str(out / "master.mcap"), str(out / "slave.mcap")]) == 0
     assert (out / "plot_assist.png").is_file()
 
 
@@ -172,3 +173,10 @@ def test_workspace_fit_recovers_a_scaled_shifted_cube() -> None:
     G = np.array(DEFAULT_GOALS)
     wmap, misfit = fit_workspace(np.array([-0.1, 0.2, 0.05]) + 0.3 * G)
     assert wmap.size == pytest.approx(0.3) and np.allclose(wmap.origin, [-0.1, 0.2, 0.05]) and misfit < 1e-12
+
+
+def test_bad_hands_on_key_fails_before_the_experiment_starts(tmp_path: Path) -> None:
+    out = tmp_path / "bad"
+    p = run_cli("demo", "-s", str(HANDS_ON), "--out", str(out), "--set", "assist.bogus=1", timeout=60)
+    assert p.returncode == 2 and "assist.bogus" in p.stderr
+    assert "hands-on assistance" not in p.stdout and not (out / "summary.json").exists()
