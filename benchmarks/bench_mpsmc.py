@@ -45,7 +45,7 @@ import time
 from dataclasses import replace
 
 import numpy as np
-from teleop.common import qp_backends
+from teleop.common.control import qp_backends
 from teleop.common.control.mpsmc import (
     MPSMC,
     Impedance,
