@@ -130,6 +130,29 @@ def test_mpsmc_ticks_match_golden(name: str, golden: dict) -> None:
     assert mpsmc_digest(name) == golden[name]
 
 
+def test_fast_message_path_writes_the_mcap_writers_bytes(tmp_path: Path) -> None:
+    """McapLog's own message appender gives the file mcap's Writer.add_message gives."""
+    import numpy as np
+    from teleop.common.runtime.mcaplog import McapLog, read_messages
+
+    files = []
+    for fast in (True, False):
+        path = tmp_path / f"{fast}.mcap"
+        with McapLog(path, chunk_size=2048, flush_interval_s=None, metadata={"m": {"k": "v"}}) as log:
+            assert (log._append is not None) is True
+            if not fast:
+                log._append = None
+            log.add_topic("/a", {"t": "number", "x": "array"})
+            log.add_topic("/b", {"t": "number", "s": "string"})
+            for k in range(500):  # several chunks; /b out of time order
+                log.write("/a", 10 * k, {"t": k * 1e-3, "x": np.arange(3.0) * k})
+                if k % 7 == 0:
+                    log.write("/b", 10 * k - 5 if k else 3, {"t": k * 1e-3, "s": "e" * (k % 13)})
+        files.append(path.read_bytes())
+    assert files[0] == files[1]
+    assert len(list(read_messages(tmp_path / "True.mcap"))) == 500 + 72
+
+
 def test_zenoh_lockstep_logs_match_golden(golden: dict, tmp_path: Path) -> None:
     assert zenoh_digests(tmp_path) == golden["ideal"]
 

@@ -53,7 +53,7 @@ from typing import IO, Any, Literal, NamedTuple
 import numpy as np
 from mcap.exceptions import InvalidMagic, McapError
 from mcap.opcode import Opcode
-from mcap.records import Channel, Message, Metadata, Schema
+from mcap.records import Channel, Message, MessageIndex, Metadata, Schema
 from mcap.stream_reader import CRCValidationError, StreamReader
 from mcap.writer import CompressionType, Writer
 from teleop.common.errors import TeleopError
@@ -180,6 +180,71 @@ except ImportError:  # pragma: no cover - orjson is a dependency; keep a pure fa
     _orjson_dumps = None
 
 
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel, sequence, log and publish time
+
+
+class _MessageAppender:
+    """What ``mcap.writer.Writer.add_message`` does for a chunked writer whose chunks
+    only we finish, in one ``struct`` call and one buffer write per message.
+
+    The same statistics, the same message index entries and the same record bytes as
+    the mcap writer (so the file is byte-identical; ``tests/test_lockstep_golden.py`` checks
+    it), without its per-message ``Message`` dataclass and five small writes. It
+    reaches into the writer's private state, so it is used only when that state has
+    the expected shape; otherwise :meth:`McapLog.write` calls the public
+    ``add_message``.
+    """
+
+    __slots__ = ("_builder", "_stats")
+
+    def __init__(self, writer: Writer) -> None:
+        self._stats = writer._Writer__statistics  # type: ignore[attr-defined]
+        self._builder = writer._Writer__chunk_builder  # type: ignore[attr-defined]
+        b, st = self._builder, self._stats
+        for obj, names in ((st, ("message_count", "message_start_time", "message_end_time",
+                                 "channel_message_counts")),
+                           (b, ("message_indices", "message_start_time", "message_end_time", "num_messages",
+                                "record_writer"))):
+            if not all(hasattr(obj, n) for n in names):
+                raise AttributeError(f"unexpected mcap writer internals: {type(obj).__name__}")
+        if not hasattr(b.record_writer, "_buffer"):
+            raise AttributeError("unexpected mcap RecordBuilder")
+
+    @classmethod
+    def for_writer(cls, writer: Writer) -> _MessageAppender | None:
+        try:
+            return cls(writer)
+        except AttributeError:
+            return None
+
+    def add(self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int) -> None:
+        st = self._stats
+        if st.message_count == 0:
+            st.message_start_time = log_time
+        elif log_time < st.message_start_time:
+            st.message_start_time = log_time
+        if log_time > st.message_end_time:
+            st.message_end_time = log_time
+        st.channel_message_counts[channel_id] += 1
+        st.message_count += 1
+        b = self._builder
+        if b.num_messages == 0:
+            b.message_start_time = log_time
+        elif log_time < b.message_start_time:
+            b.message_start_time = log_time
+        if log_time > b.message_end_time:
+            b.message_end_time = log_time
+        index = b.message_indices.get(channel_id)
+        if not index:
+            index = b.message_indices[channel_id] = MessageIndex(channel_id=channel_id, records=[])
+        buf = b.record_writer._buffer  # a new BytesIO after each finished chunk
+        index.records.append((log_time, buf.tell()))
+        b.num_messages += 1
+        buf.write(_MESSAGE_HEAD.pack(Opcode.MESSAGE, 22 + len(data), channel_id, sequence, log_time,
+                                     publish_time))
+        buf.write(data)
+
+
 class _Topic:
     """Writer-side state of one channel."""
 
@@ -260,6 +325,8 @@ class McapLog:
             self._file.close()
             raise
         self._writer = writer
+        #: the fast path of :meth:`write` (None: the writer's own ``add_message``)
+        self._append = None if os.environ.get("TELEOP_MCAP_SLOW") else _MessageAppender.for_writer(writer)
         self._last_chunk = time.monotonic()
         try:
             for name, data in metadata.items():
@@ -394,7 +461,10 @@ class McapLog:
             data = text.encode()
         sequence = entry.sequence
         entry.sequence = (sequence + 1) & 0xFFFFFFFF
-        writer.add_message(entry.channel_id, log_time_ns, data, publish_time_ns, sequence)
+        if self._append is not None:
+            self._append.add(entry.channel_id, log_time_ns, data, publish_time_ns, sequence)
+        else:
+            writer.add_message(entry.channel_id, log_time_ns, data, publish_time_ns, sequence)
         self._pending += _MESSAGE_OVERHEAD + len(data)
         if self._pending > self._chunk_size or (
             self._flush_interval_s is not None
