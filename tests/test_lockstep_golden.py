@@ -130,15 +130,17 @@ def test_mpsmc_ticks_match_golden(name: str, golden: dict) -> None:
     assert mpsmc_digest(name) == golden[name]
 
 
-def test_fast_message_path_writes_the_mcap_writers_bytes(tmp_path: Path) -> None:
-    """McapLog's own message appender gives the file mcap's Writer.add_message gives."""
+def test_fast_and_background_writing_give_the_mcap_writers_bytes(tmp_path: Path) -> None:
+    """McapLog's own message appender, and the background writer thread, give the file
+    mcap's Writer.add_message gives."""
     import numpy as np
     from teleop.common.runtime.mcaplog import McapLog, read_messages
 
     files = []
-    for fast in (True, False):
-        path = tmp_path / f"{fast}.mcap"
-        with McapLog(path, chunk_size=2048, flush_interval_s=None, metadata={"m": {"k": "v"}}) as log:
+    for fast, background in ((True, False), (False, False), (True, True)):
+        path = tmp_path / f"{fast}{background}.mcap"
+        with McapLog(path, chunk_size=2048, flush_interval_s=None, metadata={"m": {"k": "v"}},
+                     background=background, queue_limit=100) as log:
             assert (log._append is not None) is True
             if not fast:
                 log._append = None
@@ -148,9 +150,30 @@ def test_fast_message_path_writes_the_mcap_writers_bytes(tmp_path: Path) -> None
                 log.write("/a", 10 * k, {"t": k * 1e-3, "x": np.arange(3.0) * k})
                 if k % 7 == 0:
                     log.write("/b", 10 * k - 5 if k else 3, {"t": k * 1e-3, "s": "e" * (k % 13)})
+                if k == 250:
+                    log.add_metadata("mid", {"k": str(k)})  # waits for the queue, then in order
         files.append(path.read_bytes())
-    assert files[0] == files[1]
-    assert len(list(read_messages(tmp_path / "True.mcap"))) == 500 + 72
+    assert files[0] == files[1] == files[2]
+    assert len(list(read_messages(tmp_path / "TrueTrue.mcap"))) == 500 + 72
+
+
+def test_background_writer_error_reaches_the_caller(tmp_path: Path) -> None:
+    """A failure of the writer thread (here: its file closed under it) is raised by the
+    caller's next call, not lost."""
+    from teleop.common.runtime.mcaplog import McapLog, McapLogError
+
+    log = McapLog(tmp_path / "x.mcap", chunk_size=256, flush_interval_s=None, background=True)
+    log.add_topic("/a", {"t": "number"})
+    log._file.close()
+    with pytest.raises(McapLogError, match="background writer failed"):
+        for k in range(10_000):
+            log.write("/a", k, {"t": float(k)})
+            if k % 100 == 99:
+                log.flush()
+    log.close()  # the error was raised once; close() writes no summary onto the failed file
+    assert log._file.closed
+    with pytest.raises(McapLogError, match="closed"):
+        log.write("/a", 0, {"t": 0.0})
 
 
 def test_zenoh_lockstep_logs_match_golden(golden: dict, tmp_path: Path) -> None:

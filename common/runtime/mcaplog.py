@@ -23,6 +23,20 @@ Determinism:
     file **provided chunk boundaries do not depend on time**: lockstep runs that
     compare logs by bytes must pass ``flush_interval_s=None`` (size-only chunking).
 
+Background writing (``background=True``, the station processes):
+    :meth:`McapLog.write` checks and encodes the message on the caller's thread and
+    appends the bytes to a bounded queue; a writer thread adds them to the chunk and
+    finishes, compresses (zstd runs outside the GIL) and writes the chunks, so the
+    control loop never waits for a chunk. The writer thread makes exactly the calls
+    the caller would have made, in the same order, so the file is the same byte for
+    byte (lockstep). It drains the queue every :data:`WRITER_POLL_S` and works in
+    small batches (yielding the GIL between them); a full queue
+    (``queue_limit`` messages) makes :meth:`McapLog.write` wait for it (counted in
+    :attr:`McapLog.queue_waits`, nothing is dropped). Crash safety: a SIGKILL also loses
+    the messages still queued (at most a poll interval's worth at a normal rate).
+    Every other call (topics, metadata, flush, close) first waits for the queue to
+    drain. An error of the writer thread (e.g. a full disk) is raised by the next call.
+
 Non-finite floats:
     JSON has no NaN or infinity; such values are written as ``null`` (a strict JSON
     parser, as Foxglove's, then still reads the message). :func:`read_messages`
@@ -44,7 +58,9 @@ import json
 import math
 import os
 import struct
+import threading
 import time
+from collections import deque
 from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
 from types import TracebackType
@@ -245,6 +261,12 @@ class _MessageAppender:
         buf.write(data)
 
 
+#: how often the background writer looks for queued messages [s]
+WRITER_POLL_S = 0.002
+#: messages the background writer adds before it yields the GIL to the control loop
+_WRITER_BATCH = 16
+
+
 class _Topic:
     """Writer-side state of one channel."""
 
@@ -260,7 +282,8 @@ class _Topic:
 class McapLog:
     """One MCAP file per process.
 
-    Not thread-safe: write from one thread (the station's loop).
+    Not thread-safe: write from one thread (the station's loop); with
+    ``background=True`` a writer thread of the log's own does the file work.
 
     Args:
         path: file to create (truncated if it exists).
@@ -271,6 +294,9 @@ class McapLog:
             chunking, required for byte-identical lockstep logs).
         profile: MCAP header profile.
         compression: chunk compression, ``"zstd"``, ``"lz4"`` or ``"none"``.
+        background: finish and write chunks on a writer thread (module docstring).
+        queue_limit: with ``background``: most messages queued before :meth:`write`
+            waits for the writer.
 
     Raises:
         McapLogError: a bad argument, or a metadata value that is not a string.
@@ -291,6 +317,8 @@ class McapLog:
         flush_interval_s: float | None = 0.5,
         profile: str = "teleop",
         compression: Literal["zstd", "lz4", "none"] = "zstd",
+        background: bool = False,
+        queue_limit: int = 50_000,
     ) -> None:
         self._path = Path(path)
         if not isinstance(chunk_size, int) or chunk_size <= 0:
@@ -328,12 +356,70 @@ class McapLog:
         #: the fast path of :meth:`write` (None: the writer's own ``add_message``)
         self._append = None if os.environ.get("TELEOP_MCAP_SLOW") else _MessageAppender.for_writer(writer)
         self._last_chunk = time.monotonic()
+        self._queue: deque[tuple[int, int, bytes, int, int]] | None = None
+        self._queue_limit = max(1, int(queue_limit))
+        self._lock = threading.Lock()
+        self._stop = False
+        self._thread: threading.Thread | None = None
+        self._error: BaseException | None = None  # raised once by the caller's next call
+        self._failed: BaseException | None = None  # kept: close() then writes no summary
+        #: times :meth:`write` waited for a full queue (background writing)
+        self.queue_waits = 0
+        #: most messages queued at once (background writing)
+        self.queue_peak = 0
         try:
             for name, data in metadata.items():
                 self.add_metadata(name, data)
         except BaseException:
             self.close()
             raise
+        if background:
+            self._queue = deque()
+            self._thread = threading.Thread(target=self._writer_loop, name=f"mcap-writer {self._path.name}",
+                                            daemon=True)
+            self._thread.start()
+
+    # ------------------------------------------------------------ background writer
+    def _writer_loop(self) -> None:
+        q = self._queue
+        assert q is not None
+        pop = q.popleft
+        add = self._add
+        lock = self._lock
+        while True:
+            if not q:
+                if self._stop:
+                    return
+                time.sleep(WRITER_POLL_S)
+                continue
+            try:
+                with lock:
+                    for _ in range(_WRITER_BATCH):
+                        if not q:
+                            break
+                        add(*pop())
+            except BaseException as exc:  # noqa: BLE001 - handed to the caller's thread
+                self._error = self._failed = exc
+                q.clear()
+                return
+            time.sleep(0)  # let the control loop have the GIL between batches
+
+    def _raise_writer_error(self) -> None:
+        err = self._error
+        if err is not None:
+            self._error = None
+            raise McapLogError(self._path, f"background writer failed: {type(err).__name__}: {err}") from err
+
+    def _sync(self) -> None:
+        """Waits until the writer thread has written every queued message."""
+        q = self._queue
+        if q is None:
+            return
+        while q and self._error is None and self._thread is not None and self._thread.is_alive():
+            time.sleep(WRITER_POLL_S / 4)
+        with self._lock:  # the last batch is done too
+            pass
+        self._raise_writer_error()
 
     def __repr__(self) -> str:
         state = "closed" if self._writer is None else "open"
@@ -384,6 +470,7 @@ class McapLog:
                 )
             if name == _LOG_TIME:
                 raise McapLogError(self._path, f"topic {topic!r}: field name {name!r} is reserved")
+        self._sync()
         if topic in self._topics:
             if self._topics[topic].properties != props:
                 raise McapLogError(
@@ -461,16 +548,39 @@ class McapLog:
             data = text.encode()
         sequence = entry.sequence
         entry.sequence = (sequence + 1) & 0xFFFFFFFF
+        q = self._queue
+        if q is None:
+            self._add(entry.channel_id, log_time_ns, data, publish_time_ns, sequence)
+            return
+        if self._error is not None:
+            self._raise_writer_error()
+        q.append((entry.channel_id, log_time_ns, data, publish_time_ns, sequence))
+        n = len(q)
+        if n > self.queue_peak:
+            self.queue_peak = n
+            if n > self._queue_limit:
+                self._wait_for_room()
+
+    def _wait_for_room(self) -> None:
+        q = self._queue
+        assert q is not None
+        self.queue_waits += 1
+        while len(q) > self._queue_limit // 2 and self._error is None:
+            time.sleep(WRITER_POLL_S / 4)
+        self._raise_writer_error()
+
+    def _add(self, channel_id: int, log_time_ns: int, data: bytes, publish_time_ns: int, sequence: int) -> None:
+        """Adds one encoded message to the open chunk; finishes the chunk when due."""
         if self._append is not None:
-            self._append.add(entry.channel_id, log_time_ns, data, publish_time_ns, sequence)
+            self._append.add(channel_id, log_time_ns, data, publish_time_ns, sequence)
         else:
-            writer.add_message(entry.channel_id, log_time_ns, data, publish_time_ns, sequence)
+            self._open_writer().add_message(channel_id, log_time_ns, data, publish_time_ns, sequence)
         self._pending += _MESSAGE_OVERHEAD + len(data)
         if self._pending > self._chunk_size or (
             self._flush_interval_s is not None
             and time.monotonic() - self._last_chunk >= self._flush_interval_s
         ):
-            self.flush()
+            self._flush()
 
     def _fields_error(self, topic: str, entry: _Topic, payload: Mapping[str, Any]) -> McapLogError:
         missing = sorted(entry.fields - payload.keys())
@@ -503,6 +613,7 @@ class McapLog:
             McapLogError: a non-string key or value, or a closed log.
         """
         writer = self._open_writer()
+        self._sync()
         for key, value in data.items():
             if not isinstance(key, str) or not isinstance(value, str):
                 raise McapLogError(
@@ -514,27 +625,43 @@ class McapLog:
         self._file.flush()  # the record is outside any chunk: push it out now
 
     def flush(self) -> None:
-        """Finishes the open chunk (if it holds a message) and flushes the file to the OS.
+        """Finishes the open chunk (if it holds a message) and flushes the file to the OS
+        (with background writing: once every message queued so far is in it).
 
         Raises:
             McapLogError: the log is closed.
         """
+        self._open_writer()
+        self._sync()
+        self._flush()
+
+    def _flush(self) -> None:
         self._open_writer().flush()  # public mcap API: finish chunk + stream.flush()
         self._pending = 0
         self._last_chunk = time.monotonic()
 
     def close(self) -> None:
-        """Finishes the last chunk, writes the summary and footer, closes the file.
+        """Writes what is queued, finishes the last chunk, writes the summary and
+        footer, closes the file.
 
         Idempotent.
+
+        Raises:
+            McapLogError: the background writer had failed (the file is closed all the same).
         """
+        thread, self._thread = self._thread, None
+        if thread is not None:
+            self._stop = True
+            thread.join()
         writer, self._writer = self._writer, None
         if writer is None:
             return
         try:
-            writer.finish()
+            if self._failed is None:
+                writer.finish()
         finally:
             self._file.close()
+        self._raise_writer_error()
 
     def __enter__(self) -> McapLog:
         return self

@@ -87,7 +87,7 @@ def run_station(role: str, scenario: Scenario, out_dir: str | Path,
     old = signal.signal(signal.SIGTERM, _on_sigterm)
     mlog = McapLog(out / f"{role}.mcap", chunk_size=scenario.log.chunk_size,
                    flush_interval_s=None if lockstep else scenario.log.flush_interval,
-                   metadata=log_metadata(scenario))
+                   metadata=log_metadata(scenario), background=True)
     node: StationNode | None = None
     sink: Any = None
     try:
