@@ -12,6 +12,12 @@
   instant of the two stations, paced by polling waits with a short busy tail (a pure
   Python spin starves Zenoh's threads of the GIL); packets are taken at their arrival;
   counts deadline misses (a step that ends after its period) and period jitter.
+  The cyclic garbage collector is off inside the loop (everything built before it is
+  frozen out of its reach) and runs its youngest generation in the slack after a
+  step every :data:`GC_EVERY` steps, so a collection never lands inside a step.
+  ``TELEOP_RT_PRIORITY=N`` (environment) asks Linux for ``SCHED_FIFO`` priority N for
+  the loop's thread (where allowed; a warning otherwise), so other processes on the
+  machine no longer delay its wake-ups.
 - :class:`LockstepInbox` is shared by the lockstep loop and the in-process runner
   so both make the same admissions.
 """
@@ -19,7 +25,9 @@
 from __future__ import annotations
 
 import gc
+import logging
 import math
+import os
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -114,6 +122,7 @@ class LoopStats:
         deadline_misses: steps that ended after their period (real time).
         step_times: distribution of each step's work [s].
         period_errors: distribution of |start of each step minus its target| [s] (real time).
+        cpu_times: distribution of each step's CPU time on the loop's thread [s] (real time).
         waits: time spent waiting for the peer [s] (lockstep).
     """
 
@@ -122,7 +131,9 @@ class LoopStats:
     deadline_misses: int = 0
     step_times: LogHistogram = field(default_factory=LogHistogram)
     period_errors: LogHistogram = field(default_factory=LogHistogram)
+    cpu_times: LogHistogram = field(default_factory=LogHistogram)
     waits: float = 0.0
+    cpu_s: float = 0.0
 
     def as_dict(self) -> dict[str, Any]:
         st, pe = self.step_times, self.period_errors
@@ -132,6 +143,8 @@ class LoopStats:
                 "step_time_p99_s": st.quantile(0.99),
                 "period_jitter_p99_s": pe.quantile(0.99),
                 "period_jitter_max_s": pe.max, "wait_s": self.waits,
+                "step_cpu_p50_s": self.cpu_times.quantile(0.5), "step_cpu_p99_s": self.cpu_times.quantile(0.99),
+                "step_cpu_mean_s": self.cpu_s / max(1, self.steps),
                 "steps_per_s": self.steps / self.wall_s if self.wall_s > 0 else 0.0}
 
 
@@ -192,6 +205,21 @@ class StartMissed(TeleopError, RuntimeError):
 
 #: how often the real-time loop looks for packets while it waits for its next step [ns]
 POLL_NS = 500_000
+#: the real-time loop runs the collector's youngest generation after every this many steps
+GC_EVERY = 64
+
+_log = logging.getLogger(__name__)
+
+
+def _realtime_priority() -> None:
+    """``SCHED_FIFO`` at the priority in ``TELEOP_RT_PRIORITY``, when set and allowed."""
+    prio = os.environ.get("TELEOP_RT_PRIORITY", "")
+    if not prio:
+        return
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(prio)))
+    except (AttributeError, OSError, ValueError) as exc:
+        _log.warning("TELEOP_RT_PRIORITY=%s: no real-time priority (%s)", prio, exc)
 
 
 def _wait_polling(transport: Transport, node: StationNode, clock: Any, start: int, until: int) -> None:
@@ -228,16 +256,30 @@ def realtime_loop(node: StationNode, transport: Transport, *, time_base: TimeBas
         StartMissed: the loop was ready only after the agreed start instant.
     """
     stats = LoopStats()
+    # Objects made during set-up (modules, models, sessions) never need the cyclic
+    # collector again: freezing them keeps its passes short; inside the loop it runs
+    # only in the slack after a step (GC_EVERY).
+    gc.collect()
+    gc.freeze()
+    gc_was_on = gc.isenabled()
+    gc.disable()
+    _fine_timer_slack()
+    _realtime_priority()
+    try:
+        return _realtime_steps(node, transport, time_base, spin_s, stats)
+    finally:
+        if gc_was_on:
+            gc.enable()
+
+
+def _realtime_steps(node: StationNode, transport: Transport, time_base: TimeBase | None, spin_s: float,
+                    stats: LoopStats) -> LoopStats:
     steps = n_steps(node)
     period = node.period_ns
     link = node.link
     rec = node.recorder
     clock = time.perf_counter_ns
-    # Objects made during set-up (modules, models, sessions) never need the cyclic
-    # collector again: freezing them keeps its passes short inside the loop.
-    gc.collect()
-    gc.freeze()
-    _fine_timer_slack()
+    cpu = time.thread_time_ns
     if time_base is None:
         start = clock()
         origin = time.time_ns()
@@ -261,17 +303,24 @@ def realtime_loop(node: StationNode, transport: Transport, *, time_base: TimeBas
         while clock() < target:
             time.sleep(0)
         s0 = clock()
+        c0 = cpu()
         for raw in transport.drain():
             link.ingest(raw, s0 - start)
         node.step(wall_ns=s0 - start)
+        c1 = cpu()
         s1 = clock()
         miss = s1 > target + period
         err = (s0 - target) * 1e-9
         stats.step_times.add((s1 - s0) * 1e-9)
         stats.period_errors.add(err)
+        stats.cpu_times.add((c1 - c0) * 1e-9)
+        stats.cpu_s += (c1 - c0) * 1e-9
         stats.deadline_misses += miss
         stats.steps += 1
         rec.write("/loop", (k + 1) * period, {"t": (k + 1) * period * 1e-9, "step_time": (s1 - s0) * 1e-9,
-                                              "period_error": err, "deadline_miss": bool(miss)})
+                                              "period_error": err, "deadline_miss": bool(miss),
+                                              "cpu_time": (c1 - c0) * 1e-9})
+        if k % GC_EVERY == GC_EVERY - 1:
+            gc.collect(0)
     stats.wall_s = (clock() - start) * 1e-9
     return stats

@@ -11,7 +11,8 @@ in-memory columns are the same, so metrics read either:
 - ``/channel/rx``: t, seq, stamp, event, injected_delay, measured_delay, lateness, reason
 - ``/scheme``: t plus the scheme port's internal fields
 - ``/watchdog``: t, event, silence
-- ``/loop``: t, step_time, period_error, deadline_miss (real-time runs)
+- ``/loop``: t, step_time, period_error, deadline_miss, cpu_time (the step's CPU time
+  on the loop's thread) (real-time runs)
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ STATE_TOPICS: dict[str, dict[str, str]] = {
                     "lateness": "number_or_null", "reason": "string"},
     "/watchdog": {"t": "number", "event": "string", "silence": "number"},
     "/loop": {"t": "number", "step_time": "number", "period_error": "number",
-              "deadline_miss": "boolean"},
+              "deadline_miss": "boolean", "cpu_time": "number"},
 }
 
 
