@@ -1,26 +1,36 @@
-"""Step time and real-time deadline misses of the ``arm`` stations (issue 7).
+"""Step time, CPU time and real-time deadline misses of the ``arm`` stations (issues 7, 15).
 
 Prints, on this machine, in one run:
 
-1. per-station step time at 250 Hz and 1 kHz, in process (no transport): the
-   station's ``step`` (MuJoCo plant period + MPSMC + QP), split into the controller
-   (``MPSMC.step``: pinocchio model, task terms, sliding mode, closed-form hierarchy or
-   QP cascade, inverse dynamics), its QP share, and the plant (physics sub-steps with
-   friction and the grip/slab force law); and the whole node step (channel, watchdog,
-   scheme, station, encode, memory records), p50 and p99 over a Sec. 4.7 press
-   (``deploy/scenarios/sec4_7_arm.toml``) with the cyclic GC frozen as in the real-time
-   loop;
-2. a real-time run of both station processes over Zenoh on loopback at 250 Hz and at
-   1 kHz (``--seconds`` each, default 20): steps, deadline misses (a step ending after
-   its period), step time p50/p99 and where it goes (``/loop/arm``: controller, plant;
-   the rest is node, Zenoh and MCAP logging), start-of-step lateness p99.
+1. in process, per station and rate (no transport, MCAP log written by the
+   background writer as in the station processes): the station's ``step`` (MuJoCo
+   plant period + MPSMC + QP), split into the controller (``MPSMC.step``), its QP share
+   and the plant; the whole node step (channel, watchdog, scheme, station, encode,
+   records) and its CPU time on the thread (``time.thread_time_ns``), p50 and p99 over
+   a Sec. 4.7 press (``deploy/scenarios/sec4_7_arm.toml``), with the cyclic GC frozen
+   and off as in the real-time loop. Beside each, its floor measured on the same
+   ticks: bare pinocchio ``computeAllTerms`` on the controller's model (what any
+   controller pays for B, n, J), bare ``mj_step`` x the physics sub-steps of a
+   period on a scratch copy of the plant's state; and the ratio;
+2. a real-time run of both station processes over Zenoh on loopback at each rate
+   (``--duration`` s each, default 20): steps, deadline misses (a step ending after
+   its period), step time and step CPU time p50/p99, where the time goes (``/loop/arm``:
+   controller, plant; the rest is node, channel, Zenoh put, MCAP encoding), start
+   lateness, beside the floors of 1;
+3. the targets of issue 15 with met / NOT met: both stations at 1 kHz real time with
+   deadline misses <= 0.1 % and p99 step <= 400 us; the 7-DoF MPSMC step (closed-form
+   path) p99 <= 150 us (in process, at 1 kHz).
 
-Target (issue 7): both stations hold 1 kHz with p99 step <= 400 us and misses <= 0.1 %.
-Other sessions share the 2 cores of this machine: the load average before and after
-each real-time run is printed beside its figures.
+Other sessions may share the cores of this machine: the load average before and after
+each run is printed beside its figures; on a loaded machine the wall-clock figures
+(misses, p99) measure the load, the CPU times much less so.
 
-Usage: ``.venv/bin/python benchmarks/bench_arm.py [--seconds 20] [--ticks 1500] [--rates 250,1000]
-[--skip-realtime]``
+The headline (issue 15): ``.venv/bin/python benchmarks/bench_arm.py --duration 60 --rates 1000``.
+``--rt-priority N`` runs the station processes with ``TELEOP_RT_PRIORITY=N``
+(``SCHED_FIFO``, where the OS allows).
+
+Usage: ``.venv/bin/python benchmarks/bench_arm.py [--duration 20] [--ticks 1500] [--rates 250,1000]
+[--skip-realtime] [--rt-priority N]``
 """
 
 from __future__ import annotations
@@ -48,24 +58,59 @@ def _pct(a: np.ndarray) -> str:
     return f"p50 {np.percentile(a, 50) * 1e6:7.0f} us  p99 {np.percentile(a, 99) * 1e6:7.0f} us"
 
 
-def bench_inprocess(rate: int, ticks: int) -> dict[str, float]:
+def _floors(core, scratch) -> tuple[float, float]:
+    """Bare pinocchio ``computeAllTerms`` and bare ``mj_step`` x sub-steps at the core's
+    current state, on their own data (the station's are not touched) [s]."""
+    import mujoco
+    import pinocchio as pin
+
+    pdata, mdata = scratch
+    q, v = core.plant.data.qpos, core.plant.data.qvel
+    t0 = time.perf_counter()
+    pin.computeAllTerms(core.ctrl.model.pin_model, pdata, q, v)
+    t1 = time.perf_counter()
+    m = core.plant.model
+    mdata.qpos[:] = q
+    mdata.qvel[:] = v
+    mdata.qfrc_applied[:] = core.plant.data.qfrc_applied
+    t2 = time.perf_counter()
+    for _ in range(core.plant.substeps):
+        mujoco.mj_step(m, mdata)
+    t3 = time.perf_counter()
+    return t1 - t0, t3 - t2
+
+
+def _ratio(a: np.ndarray, b: np.ndarray) -> str:
+    return (f"x{np.percentile(a, 50) / max(np.percentile(b, 50), 1e-12):5.1f} p50, "
+            f"x{np.percentile(a, 99) / max(np.percentile(b, 99), 1e-12):5.1f} p99")
+
+
+def bench_inprocess(rate: int, ticks: int) -> dict[str, dict[str, np.ndarray]]:
     """Times ``ticks`` steps of each station node in lockstep, in this process."""
+    import mujoco
     import teleop.master  # noqa: F401  (registers the station factories)
     import teleop.slave  # noqa: F401
     from teleop.channel.transport import LoopbackPair
     from teleop.common.runtime.drivers import LockstepInbox
+    from teleop.common.runtime.mcaplog import McapLog
     from teleop.common.runtime.node import StationNode
 
     sc = load_scenario(SCENARIO, RATES[rate] + [f"scenario.duration={ticks / rate + 0.1}"])
     pair = LoopbackPair()
-    nodes = {"master": StationNode("master", sc, send=pair.master.send, schedule="stamp", memory=True),
-             "slave": StationNode("slave", sc, send=pair.slave.send, schedule="stamp", memory=True)}
+    tmp = Path(tempfile.mkdtemp(prefix="bench_arm_inproc_"))
+    logs = {r: McapLog(tmp / f"{r}.mcap", chunk_size=sc.log.chunk_size, flush_interval_s=None, background=True)
+            for r in ("master", "slave")}
+    nodes = {r: StationNode(r, sc, send=getattr(pair, r).send, schedule="stamp", log=logs[r])
+             for r in ("master", "slave")}
     ep = {"master": pair.master, "slave": pair.slave}
     inbox = {r: LockstepInbox(n) for r, n in nodes.items()}
-    times: dict[str, dict[str, list[float]]] = {r: {"node": [], "station": [], "control": [], "qp": [], "plant": []}
-                                                for r in nodes}
+    keys = ("node", "cpu", "station", "control", "qp", "plant", "floor_pin", "floor_mj", "closed_form")
+    times: dict[str, dict[str, list[float]]] = {r: {k: [] for k in keys} for r in nodes}
+    scratch = {r: (n.station.core.ctrl.model.pin_model.createData(), mujoco.MjData(n.station.core.plant.model))
+               for r, n in nodes.items()}
     for n in nodes.values():
         n.publish()
+    load0 = os.getloadavg()[0]
     gc.collect()
     gc.freeze()
     gc.disable()
@@ -74,38 +119,55 @@ def bench_inprocess(rate: int, ticks: int) -> dict[str, float]:
             for role in ("master", "slave"):
                 node = nodes[role]
                 t_ns = node.k * node.period_ns
+                c0 = time.thread_time_ns()
+                t0 = time.perf_counter()
                 inbox[role].feed(ep[role].drain(), t_ns)
                 inbox[role].admit_until(t_ns)
-                t0 = time.perf_counter()
                 node.step()
                 t1 = time.perf_counter()
-                tm = node.station.core.timing
+                c1 = time.thread_time_ns()
+                core = node.station.core
+                tm = core.timing
                 rec = times[role]
                 rec["node"].append(t1 - t0)
+                rec["cpu"].append((c1 - c0) * 1e-9)
                 rec["station"].append(tm["control"] + tm["plant"])
                 rec["control"].append(tm["control"])
                 rec["qp"].append(tm["qp"])
                 rec["plant"].append(tm["plant"])
+                rec["closed_form"].append(core.last.qp is None)
+                fp, fm = _floors(core, scratch[role])
+                rec["floor_pin"].append(fp)
+                rec["floor_mj"].append(fm)
     finally:
         gc.enable()
         gc.unfreeze()
+        for lg in logs.values():
+            lg.close()
     print(f"\nin process, {rate} Hz ({1e6 / rate:.0f} us period), {ticks} ticks per station, "
-          f"{nodes['slave'].scenario.slave.substeps} physics steps per tick:")
+          f"{nodes['slave'].scenario.slave.substeps} physics steps per tick (load average {load0:.2f} before, "
+          f"{os.getloadavg()[0]:.2f} after):")
     out = {}
+    skip = 20  # first ticks: caches, allocators
     for role, rec in times.items():
-        skip = 20  # first ticks: caches, allocators
-        arm = nodes[role].recorder.columns("/arm")
-        qp_cf = float(np.mean([s.startswith("closed-form") for s in arm["qp"]]))
-        print(f"  {role:6s} station step  {_pct(rec['station'][skip:])}   (closed-form fast path on {qp_cf:.1%} of ticks)")
-        print(f"         MPSMC          {_pct(rec['control'][skip:])}")
-        print(f"           of which QP  {_pct(rec['qp'][skip:])}")
-        print(f"         plant          {_pct(rec['plant'][skip:])}")
-        print(f"         node step      {_pct(rec['node'][skip:])}")
-        out[f"{role}_station_p99"] = float(np.percentile(rec["station"][skip:], 99))
+        r = {k: np.asarray(v[skip:], dtype=float) for k, v in rec.items()}
+        floor = r["floor_pin"] + r["floor_mj"]
+        print(f"  {role:6s} node step      {_pct(r['node'])}   CPU {_pct(r['cpu'])}")
+        print(f"         station step   {_pct(r['station'])}   floor {_pct(floor)}   {_ratio(r['station'], floor)}")
+        print(f"         MPSMC          {_pct(r['control'])}   floor (pinocchio computeAllTerms) "
+              f"{_pct(r['floor_pin'])}   {_ratio(r['control'], r['floor_pin'])}   "
+              f"(closed-form fast path on {r['closed_form'].mean():.1%} of ticks)")
+        print(f"           of which QP  {_pct(r['qp'])}")
+        print(f"         plant          {_pct(r['plant'])}   floor (mj_step x sub-steps) {_pct(r['floor_mj'])}   "
+              f"{_ratio(r['plant'], r['floor_mj'])}")
+        rest = r["node"] - r["station"]
+        print(f"         rest of node   {_pct(rest)}   (channel, watchdog, scheme, encode, records)")
+        out[role] = r
     return out
 
 
-def bench_realtime(rate: int, seconds: float) -> dict[str, dict[str, float]]:
+def bench_realtime(rate: int, seconds: float, floors: dict[str, dict[str, np.ndarray]] | None = None,
+                   rt_priority: int | None = None) -> dict[str, dict[str, float]]:
     """Runs both station processes in real time; returns their loop figures."""
     out_dir = Path(tempfile.mkdtemp(prefix=f"bench_arm_{rate}_"))
     ov = RATES[rate] + [f"scenario.duration={seconds}", 'scenario.clock="realtime"',
@@ -113,10 +175,20 @@ def bench_realtime(rate: int, seconds: float) -> dict[str, dict[str, float]]:
                         f"master.operator.hold_time={max(1.0, seconds - 6.0)}"]
     ov += loopback_overrides(free_port(), f"teleop/bench-arm-{uuid.uuid4().hex[:8]}")
     load0 = os.getloadavg()[0]
-    rc_m, rc_s, text = run_pair(SCENARIO, ov, out_dir, timeout_s=seconds * 3 + 90)
+    env_before = os.environ.get("TELEOP_RT_PRIORITY")
+    if rt_priority is not None:
+        os.environ["TELEOP_RT_PRIORITY"] = str(rt_priority)
+    try:
+        rc_m, rc_s, text = run_pair(SCENARIO, ov, out_dir, timeout_s=seconds * 3 + 90)
+    finally:
+        if env_before is None:
+            os.environ.pop("TELEOP_RT_PRIORITY", None)
+        else:
+            os.environ["TELEOP_RT_PRIORITY"] = env_before
     load1 = os.getloadavg()[0]
     print(f"\nreal time, two processes over Zenoh, {rate} Hz, {seconds:g} s "
-          f"(load average {load0:.2f} before, {load1:.2f} after; logs in {out_dir}):")
+          f"(load average {load0:.2f} before, {load1:.2f} after; logs in {out_dir}"
+          f"{'; SCHED_FIFO %d' % rt_priority if rt_priority is not None else ''}):")
     if rc_m or rc_s:
         print(f"  stations failed (master {rc_m}, slave {rc_s}):\n{text}")
         return {}
@@ -131,41 +203,65 @@ def bench_realtime(rate: int, seconds: float) -> dict[str, dict[str, float]]:
         print(f"  {role:6s} steps {rep['steps']}, deadline misses {rep['deadline_misses']} "
               f"({rep['deadline_miss_ratio']:.2%}), rate {rep['steps_per_s']:.1f}/s, MPSMC statuses "
               f"{ {str(k): int(v) for k, v in statuses.items()} }")
+        cpu = np.asarray(loop["cpu_time"]) if "cpu_time" in loop else np.full_like(st, np.nan)
         print(f"         step      {_pct(st)}   start lateness p99 {np.percentile(loop['period_error'], 99) * 1e6:.0f} us")
+        print(f"         step CPU  {_pct(cpu)}   (thread time of the loop)")
+        if floors and role in floors:
+            f = floors[role]["floor_pin"] + floors[role]["floor_mj"]
+            print(f"         floor     {_pct(f)}   (pinocchio + mj_step, in process)   step {_ratio(st, f)}")
         print(f"         MPSMC     {_pct(arm_t['control'])}   (QP {_pct(arm_t['qp'])})")
         print(f"         plant     {_pct(arm_t['plant'])}")
-        print(f"         rest      {_pct(rest)}   (node, channel, Zenoh put, MCAP writes)")
-        res[role] = {"miss_ratio": rep["deadline_miss_ratio"], "p99": float(np.percentile(st, 99))}
+        print(f"         rest      {_pct(rest)}   (node, channel, Zenoh put, MCAP encoding)")
+        res[role] = {"miss_ratio": rep["deadline_miss_ratio"], "p99": float(np.percentile(st, 99)),
+                     "cpu_p99": float(np.nanpercentile(cpu, 99)), "cpu_p50": float(np.nanpercentile(cpu, 50)),
+                     "p50": float(np.percentile(st, 50))}
     return res
+
+
+def _verdict(ok: bool) -> str:
+    return "met" if ok else "NOT met"
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--seconds", type=float, default=20.0, help="length of each real-time run [s] (default 20)")
+    p.add_argument("--duration", "--seconds", dest="duration", type=float, default=20.0,
+                   help="length of each real-time run [s] (default 20; the issue-15 headline: 60)")
     p.add_argument("--ticks", type=int, default=1500, help="in-process ticks per station and rate (default 1500)")
     p.add_argument("--skip-realtime", action="store_true", help="only the in-process timing")
     p.add_argument("--rates", default="250,1000", help="control rates to run, comma-separated (default 250,1000)")
+    p.add_argument("--rt-priority", type=int, default=None, metavar="N",
+                   help="run the station processes with TELEOP_RT_PRIORITY=N (SCHED_FIFO where allowed)")
     args = p.parse_args()
     rates = [int(r) for r in args.rates.split(",")]
-    for rate in rates:
-        bench_inprocess(rate, args.ticks)
-    if args.skip_realtime:
-        return
-    met = True
+    print(f"bench_arm: {os.cpu_count()} CPUs, load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    inproc = {rate: bench_inprocess(rate, args.ticks) for rate in rates}
     lines = []
-    for rate in rates:
-        r = bench_realtime(rate, args.seconds)
-        if not r:
-            met = False
-        for role, v in r.items():
-            lines.append(f"{rate} Hz {role}: p99 step {v['p99'] * 1e6:.0f} us, misses {v['miss_ratio']:.2%}")
-            if rate == 1000:
-                met = met and v["p99"] <= 400e-6 and v["miss_ratio"] <= 1e-3
-    met = met and 1000 in rates
-    print("\ntarget (both stations at 1 kHz, p99 step <= 400 us, misses <= 0.1 %):")
+    if 1000 in rates:
+        for role, r in inproc[1000].items():
+            cf = r["control"][r["closed_form"].astype(bool)]
+            if cf.size:
+                p50, p99 = np.percentile(cf, 50) * 1e6, np.percentile(cf, 99) * 1e6
+                fl = np.percentile(r["floor_pin"], 99) * 1e6
+                lines.append(f"7-DoF MPSMC step (closed form), {role:6s}, in process 1 kHz: p50 {p50:.0f} / p99 "
+                             f"{p99:.0f} us (floor p99 {fl:.0f} us) vs p99 <= 150 us: {_verdict(p99 <= 150)}")
+    if not args.skip_realtime:
+        for rate in rates:
+            r = bench_realtime(rate, args.duration, inproc.get(rate), args.rt_priority)
+            if rate != 1000:
+                continue
+            if not r:
+                lines.append("arm stations at 1 kHz real time: the run failed: NOT met")
+            for role, v in r.items():
+                lines.append(f"arm {role:6s} 1 kHz real time: deadline misses {v['miss_ratio']:.3%} vs <= 0.1 %: "
+                             f"{_verdict(v['miss_ratio'] <= 1e-3)}; step p50 {v['p50'] * 1e6:.0f} / p99 "
+                             f"{v['p99'] * 1e6:.0f} us vs p99 <= 400 us: {_verdict(v['p99'] <= 400e-6)} "
+                             f"(CPU p50 {v['cpu_p50'] * 1e6:.0f} / p99 {v['cpu_p99'] * 1e6:.0f} us)")
+    print("\ntargets (issue 15):")
+    if not lines:
+        print("  (none at these rates: the targets are at 1000 Hz)")
     for line in lines:
         print("  " + line)
-    print("  -> " + ("met" if met else "NOT met"))
+
 
 if __name__ == "__main__":
     main()
