@@ -72,6 +72,7 @@ class ArmMaster(MasterStation):
         self.Mm, self.Dm, self.Km, self.kf = imp.Mm, imp.Dm, imp.Km, imp.kf
         self.Kh, self.Dh = op.stiffness, op.damping
         self.reference = make_reference(op, scenario.slave.environment, 3)
+        self._ref_cache: tuple[float, list[tuple[float, float]]] | None = None
         options = ArmOptions.from_table(scenario.master.options, "master.options")
         self.extra_topics: Mapping[str, Mapping[str, str]] = {"/arm": ARM_FIELDS, "/loop/arm": ARM_TIMING_FIELDS}
         self.core = ArmCore("master", scenario, (imp.Mm, imp.Dm, imp.Km), options, self.grip)
@@ -85,16 +86,25 @@ class ArmMaster(MasterStation):
         return (f"ArmMaster(Mm={self.Mm}, Dm={self.Dm}, Km={self.Km}, kf={self.kf}, "
                 f"grip=(K={self.Kh}, D={self.Dh}), {self.reference!r}, {self.core!r})")
 
+    def _reference_at(self, t: float) -> list[tuple[float, float]]:
+        """The operator's reference (x_r, x_r') of each axis at ``t``, kept for the
+        last ``t`` asked (the grip at the tick's end and the logged reference share it)."""
+        cached = self._ref_cache
+        if cached is not None and cached[0] == t:
+            return cached[1]
+        ref = self.reference.axis
+        axes = [ref(t, k) for k in range(3)]
+        self._ref_cache = (t, axes)
+        return axes
+
     def _reference(self, t: float) -> np.ndarray:
-        return np.array([self.reference.axis(t, k)[0] for k in range(3)])
+        return np.array([a[0] for a in self._reference_at(t)])
 
     def grip(self, t: float, x: np.ndarray, v: np.ndarray) -> np.ndarray:
         """The operator's force on the arm [N], (3,), at time ``t`` [s] for TCP state x, v."""
-        ref = self.reference.axis
         out = np.empty(3)
         Kh, Dh = self.Kh, self.Dh
-        for k in range(3):
-            xr, vr = ref(t, k)
+        for k, (xr, vr) in enumerate(self._reference_at(t)):
             out[k] = Kh * (xr - x[k]) + Dh * (vr - v[k])
         return out
 

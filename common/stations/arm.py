@@ -614,6 +614,7 @@ class ArmCore:
         self._tau_applied_last = np.zeros(7)
         self.last: ControlOutput | None = None
         self.record: dict[str, Any] = {}
+        self._tcp_cache: tuple[np.ndarray, np.ndarray] | None = None
         self.timing: dict[str, float] = {}
         self.view: Any = None
         if visual:
@@ -631,7 +632,16 @@ class ArmCore:
     def tcp(self) -> tuple[np.ndarray, np.ndarray]:
         """TCP position in the task frame [m] and velocity [m/s] now, each (3,)."""
         x, v = self.law.state(self.plant, fresh=True)
+        self._tcp_cache = (x.copy(), v)
         return x.copy(), v
+
+    def _tcp_now(self) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`tcp`, reusing the values of a call since the last physics step (the
+        stations read the TCP after each step; the next tick starts from that state)."""
+        c = self._tcp_cache
+        if c is None:
+            return self.tcp()
+        return c[0].copy(), c[1].copy()
 
     def measure(self, true_force: np.ndarray) -> np.ndarray:
         """The force sensor: external force on the robot now, shape (3,) [N].
@@ -680,14 +690,16 @@ class ArmCore:
         """
         plant = self.plant
         q, v = plant.q, plant.v
-        x, xd = self.tcp()
+        x, xd = self._tcp_now()
         R = plant.data.site_xmat[self.law._sid].reshape(3, 3)
-        e_ori = float(np.linalg.norm(pin.log3(R @ self.R0.T)))
+        r = pin.log3(R @ self.R0.T)
+        e_ori = math.sqrt(r.dot(r))  # = np.linalg.norm(r), without its Python wrapper
         c0 = time.perf_counter()
         out = self.ctrl.step(q, v, f_ext=f_ext, t=t, f_virtual=f_virtual)
         c1 = time.perf_counter()
         tau = self.fir(out.tau)
         plant.step(tau)
+        self._tcp_cache = None
         c2 = time.perf_counter()
         self._tau_applied_last = plant.applied_torque.copy()
         self.last = out
@@ -696,7 +708,9 @@ class ArmCore:
             "t": t, "q": q, "qd": v, "x": x, "xd": xd, "x_r": x_r, "xd_r": xd_r, "xdd_r": xdd_r,
             "f_ext": np.array(f_ext, dtype=float), "f_virtual": np.array(f_virtual, dtype=float), "e_ori": e_ori,
             "tau": np.array(out.tau), "tau_req": np.array(out.tau_requested), "tau_applied": self._tau_applied_last,
-            "tau_friction": self.friction.torque(v), "v0": np.array(out.v0), "v_smc": np.array(out.v_smc),
+            # the plant's first physics step evaluated tau_f at this very q' (mj_step1
+            # leaves qvel alone): the same array as self.friction.torque(v)
+            "tau_friction": plant.friction_torque_start, "v0": np.array(out.v0), "v_smc": np.array(out.v_smc),
             "sigma": np.array(out.sigma_q),
             "status": out.status, "qp": ",".join(out.qp_status), "saturated": bool(out.saturated),
         }

@@ -45,6 +45,7 @@ class Environment(Protocol):
 
 
 _WARNINGS = [(int(getattr(mujoco.mjtWarning, n)), n) for n in dir(mujoco.mjtWarning) if n.startswith("mjWARN_")]
+_WARNING_INDEX = np.array([i for i, _ in _WARNINGS], dtype=np.intp)
 
 
 class MujocoPlant:
@@ -93,6 +94,9 @@ class MujocoPlant:
         self.environments = list(environments)
         self._qfrc = np.zeros(self.nv)
         self.applied_torque = np.zeros(self.nv)  #: actuator torque of the last tick [N m]
+        #: the friction torque tau_f(q') of the last tick's first physics step, i.e. at
+        #: the tick's start state (None before a step, or without friction) [N m]
+        self.friction_torque_start: np.ndarray | None = None
         self.joint_names = tuple(self.model.joint(i).name for i in range(self.model.njnt))
         self._warn0 = self._warning_counts()
         self._t_start = 0.0
@@ -169,13 +173,17 @@ class MujocoPlant:
         d = self.data
         self._t_start = float(d.time)
         m = self.model
-        for _ in range(self.substeps):
+        friction = self.friction
+        for i in range(self.substeps):
             # mj_step1 computes the position/velocity stages, so friction and the
             # environments see the current state; mj_step2 then integrates.
             mujoco.mj_step1(m, d)
             qfrc = tau.copy()
-            if self.friction is not None:
-                qfrc -= self.friction.torque(d.qvel)
+            if friction is not None:
+                tau_f = friction.torque(d.qvel)
+                if i == 0:
+                    self.friction_torque_start = tau_f
+                qfrc -= tau_f
             for env in self.environments:
                 env.apply(self, qfrc)
             d.qfrc_applied[:] = qfrc
@@ -183,16 +191,16 @@ class MujocoPlant:
         self._check()
 
     def _warning_counts(self) -> np.ndarray:
-        return np.array([self.data.warning[i].number for i, _ in _WARNINGS])
+        return self.data.warning.number[_WARNING_INDEX]  # fancy indexing: a copy
 
     def _check(self) -> None:
         counts = self._warning_counts()
-        fired = [n for (i, n), c, c0 in zip(_WARNINGS, counts, self._warn0) if c > c0]
-        if fired:
+        if (counts > self._warn0).any():
+            fired = [n for (i, n), c, c0 in zip(_WARNINGS, counts, self._warn0) if c > c0]
             self._warn0 = counts
             # MuJoCo resets the data on a bad qacc: report the time the tick started
             raise PlantError("MuJoCo warning(s) " + ", ".join(fired), self._t_start, fired)
-        if not (np.all(np.isfinite(self.data.qpos)) and np.all(np.isfinite(self.data.qvel))):
+        if not (np.isfinite(self.data.qpos).all() and np.isfinite(self.data.qvel).all()):
             raise PlantError("non-finite state", self.time)
 
     def __repr__(self) -> str:
