@@ -5,8 +5,12 @@ Prints, on this machine, side by side in one run:
 1. one-way latency the transport adds (p50, p99, max), 1 kHz both ways on loopback:
    two processes, each publishing encoded master/slave state messages at 1 kHz with
    the real :class:`ZenohTransport` (express, DROP, REAL_TIME) while a receive thread
-   blocks on the FIFO handler and stamps each arrival; latency = arrival wall clock
-   minus the sender's wall clock in the message (same host, same clock);
+   polls the ring handler and stamps each arrival; latency = arrival wall clock
+   minus the sender's wall clock in the message (same host, same clock). Beside it,
+   in alternating rounds of the same run, its floor: bare zenoh-python (a session of
+   the same configuration, one publisher with the same QoS, raw payloads of the same
+   size carrying only the send stamp, the same receive thread), and the ratio
+   (issue-15 target: <= 1.3x at p50 and p99);
 2. delivery error: scheduled minus actual delivery of packets in a real-time run of
    both stations at 1 kHz with a constant 50 ms delay (the ``lateness`` of each
    delivered packet in the logs), and the share delivered within 1 ms;
@@ -16,6 +20,11 @@ Prints, on this machine, side by side in one run:
 
 Targets (issue 2): added latency p50 <= 200 us, p99 <= 1 ms; 99.9 % delivered within
 1 ms of schedule; lockstep >= 2000 steps/s; real-time deadline misses <= 0.1 %.
+Targets (issue 15), printed at the end with met / NOT met: the ideal stations at 1 kHz
+both ways with deadline misses <= 0.05 %; station-path latency <= 1.3x the bare Zenoh
+floor; no step starting more than 5 periods late (no loop stall) in the real-time
+run. The step CPU time (thread time) of the real-time run is printed beside its wall
+time: on a shared machine the wall figures measure the load as much as the code.
 
 With ``--tls`` (issue 10) it prints instead, in one run:
 
@@ -31,13 +40,15 @@ With ``--tls`` (issue 10) it prints instead, in one run:
    machine RSS rises in steps after long stalls (a burst of packets raises the
    allocators' high-water mark) and stays flat between them.
 
-Usage: ``.venv/bin/python benchmarks/bench_transport.py [--seconds 10] [--tls [--minutes 10]]``
+Usage: ``.venv/bin/python benchmarks/bench_transport.py [--seconds 10] [--rounds 4] [--tls [--minutes 10]]``
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import struct
 import subprocess
 import sys
 import tempfile
@@ -104,6 +115,84 @@ def latency_peer(role: str, port: int, prefix: str, seconds: float, out: str, ca
         th.join()
         tr.bye()
     Path(out).write_text(json.dumps(lat))
+
+
+def bare_peer(role: str, port: int, prefix: str, seconds: float, out: str, size: int) -> None:
+    """One side of the bare-Zenoh floor: the station's session configuration and QoS, raw
+    payloads of ``size`` bytes (a flag and the send stamp), no codec, no transport class."""
+    import zenoh
+    from teleop.channel.transport import zenoh_config
+
+    sc = load_scenario(None, loopback_overrides(port, prefix))
+    conf = zenoh_config(sc.transport, role, sc.base_dir)
+    peer = "slave" if role == "master" else "master"
+    lat: list[float] = []
+    heard = threading.Event()
+    with zenoh.open(conf) as session:
+        pub = session.declare_publisher(f"{prefix}/bare/{role}", congestion_control=zenoh.CongestionControl.DROP,
+                                        priority=zenoh.Priority.REAL_TIME, express=True)
+        sub = session.declare_subscriber(f"{prefix}/bare/{peer}", zenoh.handlers.RingChannel(2048))
+        stop = threading.Event()
+
+        def receive() -> None:
+            while not stop.is_set():
+                sample = sub.try_recv()
+                if sample is None:
+                    time.sleep(20e-6)
+                    continue
+                now = time.time_ns()
+                raw = sample.payload.to_bytes()
+                heard.set()
+                if raw[0] == 1:
+                    lat.append((now - struct.unpack_from("<q", raw, 1)[0]) * 1e-9)
+
+        th = threading.Thread(target=receive, daemon=True)
+        th.start()
+        pad = bytes(max(0, size - 9))
+        deadline = time.monotonic() + 30.0
+        while not heard.is_set() and time.monotonic() < deadline:  # both subscribed
+            pub.put(b"\x00" + bytes(8) + pad)
+            time.sleep(0.01)
+        for _ in range(5):
+            pub.put(b"\x00" + bytes(8) + pad)
+            time.sleep(0.01)
+        period = 1_000_000
+        start = time.perf_counter_ns()
+        for k in range(int(seconds * 1000)):
+            target = start + k * period
+            while (rem := target - time.perf_counter_ns()) > 150_000:
+                time.sleep((rem - 150_000) * 1e-9)
+            while time.perf_counter_ns() < target:
+                time.sleep(0)
+            pub.put(b"\x01" + struct.pack("<q", time.time_ns()) + pad)
+        time.sleep(0.2)
+        stop.set()
+        th.join()
+    Path(out).write_text(json.dumps(lat))
+
+
+def _message_size() -> int:
+    codec = MessageCodec(dof=1, send_type=MASTER_STATE, recv_type=SLAVE_STATE, limits=LIMITS)
+    return len(codec.encode(seq=1000, step=1000, t=1.0, wall_ns=time.time_ns(),
+                            data={"x_m": [0.1], "v_m": [0.0], "F_h": [1.0], "F_ed": [0.0]}))
+
+
+def bare_pair(seconds: float, tmp: Path) -> dict[str, np.ndarray]:
+    """Runs both bare-Zenoh peers; latencies by receiver."""
+    port, prefix = free_port(), f"teleop/bench-bare-{uuid.uuid4().hex[:6]}"
+    size = _message_size()
+    procs = [subprocess.Popen([sys.executable, __file__, "--seconds", str(seconds), "--bare-peer", role,
+                               str(port), prefix, str(tmp / f"lat-bare-{role}.json"), str(size)])
+             for role in ("slave", "master")]
+    for p in procs:
+        p.wait(timeout=seconds + 60)
+        assert p.returncode == 0, "bare zenoh peer failed"
+    return {role: np.array(json.loads((tmp / f"lat-bare-{role}.json").read_text()))
+            for role in ("master", "slave")}
+
+
+def _verdict(ok: bool) -> str:
+    return "met" if ok else "NOT met"
 
 
 def pct(x: np.ndarray) -> str:
@@ -196,9 +285,16 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--tls", action="store_true", help="mTLS vs plaintext latency, and memory over a long run")
     ap.add_argument("--minutes", type=float, default=10.0, help="with --tls: length of the memory run [min]")
-    ap.add_argument("--rounds", type=int, default=4, help="with --tls: alternating plaintext/TLS latency rounds")
+    ap.add_argument("--rounds", type=int, default=4,
+                    help="alternating rounds of the latency comparison (station vs bare Zenoh; with --tls: "
+                         "plaintext vs TLS)")
     ap.add_argument("--peer", nargs=5, help=argparse.SUPPRESS)
+    ap.add_argument("--bare-peer", nargs=5, help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.bare_peer:
+        role, port, prefix, out, size = args.bare_peer
+        bare_peer(role, int(port), prefix, args.seconds, out, int(size))
+        return
     if args.peer:
         role, port, prefix, out, ca = args.peer
         latency_peer(role, int(port), prefix, args.seconds, out, ca)
@@ -209,10 +305,24 @@ def main() -> None:
         bench_tls(args, tmp)
         return
 
-    # 1. added one-way latency, 1 kHz both ways
-    port, prefix = free_port(), f"teleop/bench-{uuid.uuid4().hex[:6]}"
-    for role, lat in latency_pair(args.seconds, tmp, "").items():
-        print(f"added latency, to {role:6s} ({len(lat)} packets): {pct(lat)}")
+    targets: list[str] = []
+    print(f"# {os.cpu_count()} CPUs, load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    # 1. added one-way latency, 1 kHz both ways: the station's transport and codec, and
+    # the bare Zenoh floor, in alternating rounds (a load change then biases neither)
+    station: dict[str, list[np.ndarray]] = {"master": [], "slave": []}
+    bare: dict[str, list[np.ndarray]] = {"master": [], "slave": []}
+    for _ in range(args.rounds):
+        for role, lat in latency_pair(args.seconds / args.rounds, tmp, "").items():
+            station[role].append(lat)
+        for role, lat in bare_pair(args.seconds / args.rounds, tmp).items():
+            bare[role].append(lat)
+    for role in ("master", "slave"):
+        a, b = np.concatenate(station[role]), np.concatenate(bare[role])
+        r50, r99 = np.percentile(a, 50) / np.percentile(b, 50), np.percentile(a, 99) / np.percentile(b, 99)
+        print(f"added latency, to {role:6s} ({len(a)} packets): {pct(a)}")
+        print(f"  floor: bare zenoh   ({len(b)} packets): {pct(b)}   ratio x{r50:.2f} p50, x{r99:.2f} p99")
+        targets.append(f"latency to {role:6s} vs bare Zenoh: x{r50:.2f} p50, x{r99:.2f} p99 vs <= 1.3x: "
+                       f"{_verdict(r50 <= 1.3 and r99 <= 1.3)}")
 
     # 2.-3. real-time run at 1 kHz both ways, constant 50 ms delay
     ov = [f"scenario.duration={args.seconds}", 'scenario.clock="realtime"', "slave.rate=1000", "slave.substep=5e-5",
@@ -225,11 +335,17 @@ def main() -> None:
         rx = read_topic_arrays(tmp / "rt" / f"{role}.mcap", "/channel/rx")
         late = rx["lateness"][rx["event"] == "delivered"].astype(float)
         loop = json.loads((tmp / "rt" / f"{role}.json").read_text())["loop"]
+        lp = read_topic_arrays(tmp / "rt" / f"{role}.mcap", "/loop")
+        stall = float(np.max(lp["period_error"])) * 1000.0  # periods at 1 kHz
         print(f"delivery lateness at {role:6s} ({len(late)} packets): {pct(late)}   within 1 ms: "
               f"{np.mean(late <= 1e-3) * 100:.3f} %")
         print(f"real-time {role:6s}: {loop['steps']} steps, deadline misses {loop['deadline_misses']} "
               f"({loop['deadline_miss_ratio'] * 100:.3f} %), step time p50 {loop['step_time_p50_s'] * 1e6:.0f} us "
-              f"p99 {loop['step_time_p99_s'] * 1e6:.0f} us")
+              f"p99 {loop['step_time_p99_s'] * 1e6:.0f} us, step CPU p50 {loop['step_cpu_p50_s'] * 1e6:.0f} us "
+              f"p99 {loop['step_cpu_p99_s'] * 1e6:.0f} us, latest step start {stall:.1f} periods late")
+        targets.append(f"ideal {role:6s} 1 kHz real time: deadline misses {loop['deadline_miss_ratio'] * 100:.3f} % "
+                       f"vs <= 0.05 %: {_verdict(loop['deadline_miss_ratio'] <= 5e-4)}; latest step start "
+                       f"{stall:.1f} periods late vs <= 5: {_verdict(stall <= 5.0)}")
 
     # 4. lockstep throughput
     ov = [f"scenario.duration={args.seconds}", 'scenario.clock="lockstep"']
@@ -241,6 +357,9 @@ def main() -> None:
           f"{loop['steps_per_s']:.0f} steps/s (slave steps alongside at 250 Hz)")
     r = run_inprocess(load_scenario(None, ov), memory=False)
     print(f"lockstep in-process: {r.master.k} master steps in {r.wall_s:.2f} s = {r.master.k / r.wall_s:.0f} steps/s")
+    print(f"\ntargets (issue 15; load average now {os.getloadavg()[0]:.2f}):")
+    for line in targets:
+        print("  " + line)
 
 
 if __name__ == "__main__":
