@@ -16,8 +16,8 @@
   frozen out of its reach) and runs its youngest generation in the slack after a
   step every :data:`GC_EVERY` steps, so a collection never lands inside a step.
   ``TELEOP_RT_PRIORITY=N`` (environment) asks Linux for ``SCHED_FIFO`` priority N for
-  the loop's thread (where allowed; a warning otherwise), so other processes on the
-  machine no longer delay its wake-ups.
+  the loop's thread and N-1 for its log's writer thread (where allowed; a warning
+  otherwise), so other processes on the machine no longer delay its wake-ups.
 - :class:`LockstepInbox` is shared by the lockstep loop and the in-process runner
   so both make the same admissions.
 """
@@ -211,13 +211,20 @@ GC_EVERY = 64
 _log = logging.getLogger(__name__)
 
 
-def _realtime_priority() -> None:
-    """``SCHED_FIFO`` at the priority in ``TELEOP_RT_PRIORITY``, when set and allowed."""
+def _realtime_priority(node: StationNode) -> None:
+    """``SCHED_FIFO`` at the priority in ``TELEOP_RT_PRIORITY`` for the loop's thread, and
+    one below it for the log's background writer (a writer preempted while it holds the
+    GIL would stall the loop), when set and allowed."""
     prio = os.environ.get("TELEOP_RT_PRIORITY", "")
     if not prio:
         return
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(int(prio)))
+        p = int(prio)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(p))
+        log = node.recorder.log
+        tid = getattr(log, "writer_thread_id", None) if log is not None else None
+        if tid is not None:
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(max(1, p - 1)))
     except (AttributeError, OSError, ValueError) as exc:
         _log.warning("TELEOP_RT_PRIORITY=%s: no real-time priority (%s)", prio, exc)
 
@@ -264,7 +271,7 @@ def realtime_loop(node: StationNode, transport: Transport, *, time_base: TimeBas
     gc_was_on = gc.isenabled()
     gc.disable()
     _fine_timer_slack()
-    _realtime_priority()
+    _realtime_priority(node)
     try:
         return _realtime_steps(node, transport, time_base, spin_s, stats)
     finally:

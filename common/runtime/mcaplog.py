@@ -379,6 +379,12 @@ class McapLog:
                                             daemon=True)
             self._thread.start()
 
+    @property
+    def writer_thread_id(self) -> int | None:
+        """The OS thread id of the background writer (None: no background writing)."""
+        th = self._thread
+        return th.native_id if th is not None else None
+
     # ------------------------------------------------------------ background writer
     def _writer_loop(self) -> None:
         q = self._queue
