@@ -27,10 +27,11 @@ each run is printed beside its figures; on a loaded machine the wall-clock figur
 
 The headline (issue 15): ``.venv/bin/python benchmarks/bench_arm.py --duration 60 --rates 1000``.
 ``--rt-priority N`` runs the station processes with ``TELEOP_RT_PRIORITY=N``
-(``SCHED_FIFO``, where the OS allows).
+(``SCHED_FIFO``, where the OS allows); ``--pin`` pins the master's loop to CPU 0 and the
+slave's to CPU 1.
 
 Usage: ``.venv/bin/python benchmarks/bench_arm.py [--duration 20] [--ticks 1500] [--rates 250,1000]
-[--skip-realtime] [--rt-priority N]``
+[--skip-realtime] [--rt-priority N] [--pin]``
 """
 
 from __future__ import annotations
@@ -167,7 +168,7 @@ def bench_inprocess(rate: int, ticks: int) -> dict[str, dict[str, np.ndarray]]:
 
 
 def bench_realtime(rate: int, seconds: float, floors: dict[str, dict[str, np.ndarray]] | None = None,
-                   rt_priority: int | None = None) -> dict[str, dict[str, float]]:
+                   rt_priority: int | None = None, pin: bool = False) -> dict[str, dict[str, float]]:
     """Runs both station processes in real time; returns their loop figures."""
     out_dir = Path(tempfile.mkdtemp(prefix=f"bench_arm_{rate}_"))
     ov = RATES[rate] + [f"scenario.duration={seconds}", 'scenario.clock="realtime"',
@@ -175,20 +176,26 @@ def bench_realtime(rate: int, seconds: float, floors: dict[str, dict[str, np.nda
                         f"master.operator.hold_time={max(1.0, seconds - 6.0)}"]
     ov += loopback_overrides(free_port(), f"teleop/bench-arm-{uuid.uuid4().hex[:8]}")
     load0 = os.getloadavg()[0]
-    env_before = os.environ.get("TELEOP_RT_PRIORITY")
+    env = {}
     if rt_priority is not None:
-        os.environ["TELEOP_RT_PRIORITY"] = str(rt_priority)
+        env["TELEOP_RT_PRIORITY"] = str(rt_priority)
+    if pin:
+        env.update(TELEOP_CPUS_MASTER="0", TELEOP_CPUS_SLAVE=str(min(1, (os.cpu_count() or 1) - 1)))
+    before = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
     try:
         rc_m, rc_s, text = run_pair(SCENARIO, ov, out_dir, timeout_s=seconds * 3 + 90)
     finally:
-        if env_before is None:
-            os.environ.pop("TELEOP_RT_PRIORITY", None)
-        else:
-            os.environ["TELEOP_RT_PRIORITY"] = env_before
+        for k, v in before.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
     load1 = os.getloadavg()[0]
     print(f"\nreal time, two processes over Zenoh, {rate} Hz, {seconds:g} s "
           f"(load average {load0:.2f} before, {load1:.2f} after; logs in {out_dir}"
-          f"{'; SCHED_FIFO %d' % rt_priority if rt_priority is not None else ''}):")
+          f"{'; SCHED_FIFO %d' % rt_priority if rt_priority is not None else ''}"
+          f"{'; master loop on CPU 0, slave loop on CPU 1' if pin else ''}):")
     if rc_m or rc_s:
         print(f"  stations failed (master {rc_m}, slave {rc_s}):\n{text}")
         return {}
@@ -231,6 +238,8 @@ def main() -> None:
     p.add_argument("--rates", default="250,1000", help="control rates to run, comma-separated (default 250,1000)")
     p.add_argument("--rt-priority", type=int, default=None, metavar="N",
                    help="run the station processes with TELEOP_RT_PRIORITY=N (SCHED_FIFO where allowed)")
+    p.add_argument("--pin", action="store_true",
+                   help="pin the master's loop to CPU 0 and the slave's to CPU 1 (TELEOP_CPUS_MASTER/SLAVE)")
     args = p.parse_args()
     rates = [int(r) for r in args.rates.split(",")]
     print(f"bench_arm: {os.cpu_count()} CPUs, load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
@@ -246,7 +255,7 @@ def main() -> None:
                              f"{p99:.0f} us (floor p99 {fl:.0f} us) vs p99 <= 150 us: {_verdict(p99 <= 150)}")
     if not args.skip_realtime:
         for rate in rates:
-            r = bench_realtime(rate, args.duration, inproc.get(rate), args.rt_priority)
+            r = bench_realtime(rate, args.duration, inproc.get(rate), args.rt_priority, args.pin)
             if rate != 1000:
                 continue
             if not r:

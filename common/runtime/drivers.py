@@ -17,7 +17,9 @@
   step every :data:`GC_EVERY` steps, so a collection never lands inside a step.
   ``TELEOP_RT_PRIORITY=N`` (environment) asks Linux for ``SCHED_FIFO`` priority N for
   the loop's thread and N-1 for its log's writer thread (where allowed; a warning
-  otherwise), so other processes on the machine no longer delay its wake-ups.
+  otherwise), so other processes on the machine no longer delay its wake-ups;
+  ``TELEOP_CPUS_MASTER=0`` / ``TELEOP_CPUS_SLAVE=1`` (comma-separated CPU numbers) pin
+  the loop's thread to those CPUs (its caches stay warm between steps).
 - :class:`LockstepInbox` is shared by the lockstep loop and the in-process runner
   so both make the same admissions.
 """
@@ -215,6 +217,12 @@ def _realtime_priority(node: StationNode) -> None:
     """``SCHED_FIFO`` at the priority in ``TELEOP_RT_PRIORITY`` for the loop's thread, and
     one below it for the log's background writer (a writer preempted while it holds the
     GIL would stall the loop), when set and allowed."""
+    cpus = os.environ.get(f"TELEOP_CPUS_{node.role.upper()}", "")
+    if cpus:
+        try:
+            os.sched_setaffinity(0, {int(c) for c in cpus.split(",")})
+        except (AttributeError, OSError, ValueError) as exc:
+            _log.warning("TELEOP_CPUS_%s=%s: affinity not set (%s)", node.role.upper(), cpus, exc)
     prio = os.environ.get("TELEOP_RT_PRIORITY", "")
     if not prio:
         return
