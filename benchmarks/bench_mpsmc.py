@@ -33,6 +33,9 @@ The load average of the machine is printed with the figures: on a shared 2-core
 machine the p99 is set by other processes as much as by the controller, so compare
 figures only within one run (or interleaved runs) and at similar load.
 
+The issue-15 targets are printed at the end with met / NOT met: the 7-DoF step on the
+closed-form path p99 <= 150 us, the 4-DoF ticks that run the QP cascade p99 <= 300 us.
+
 Run:  ``.venv/bin/python benchmarks/bench_mpsmc.py [--ticks 1500] [--gc] [--pace HZ]``
 """
 
@@ -212,6 +215,7 @@ def bench(
     print(f"  overhead over the floor  p50 {np.percentile(r['step'] - floor, 50) * 1e6:7.1f} us")
     if (~fast).any():
         print(f"  ticks that ran the QP cascade: step {_pct(r['step'][~fast])}, QP {_pct(r['qp'][~fast])}")
+        print(f"    their floor: pinocchio + native PIQP {_pct(floor[~fast])}   (PIQP alone {_pct(r['floor_qp'][~fast])})")
     if fast.any():
         print(f"  ticks on the fast path:        step {_pct(r['step'][fast])}")
     return r
@@ -230,8 +234,22 @@ def main() -> None:
     res = {}
     for name, setup in (("4dof-3.7", _setup_4dof_37), ("4dof-2lvl", _setup_4dof_2lvl), ("7dof-2lvl", _setup_7dof)):
         res[name] = bench(name, setup, args.ticks, args.gc, not args.no_fast_path, args.pace)
-    p99 = np.percentile(res["7dof-2lvl"]["step"], 99) * 1e6
-    print(f"\n7-DoF p99 {p99:.0f} us vs target 250 us: {'met' if p99 <= 250 else 'NOT met'}")
+    r7 = res["7dof-2lvl"]
+    cf7 = r7["step"][r7["cf"].astype(bool)]
+    print("\ntargets (issue 15):")
+    if cf7.size:
+        p50, p99 = np.percentile(cf7, 50) * 1e6, np.percentile(cf7, 99) * 1e6
+        fl = r7["floor_pin"][r7["cf"].astype(bool)]
+        print(f"  7-DoF MPSMC step (closed-form path): p50 {p50:.0f} / p99 {p99:.0f} us (floor, pinocchio: p50 "
+              f"{np.percentile(fl, 50) * 1e6:.0f} / p99 {np.percentile(fl, 99) * 1e6:.0f} us) vs p99 <= 150 us: "
+              f"{'met' if p99 <= 150 else 'NOT met'}")
+    for name in ("4dof-3.7", "4dof-2lvl"):
+        r = res[name]
+        qp = ~r["cf"].astype(bool)
+        if qp.any():
+            p50, p99 = np.percentile(r["step"][qp], 50) * 1e6, np.percentile(r["step"][qp], 99) * 1e6
+            print(f"  {name} ticks that run the QP cascade: p50 {p50:.0f} / p99 {p99:.0f} us vs p99 <= 300 us: "
+                  f"{'met' if p99 <= 300 else 'NOT met'}")
 
 
 if __name__ == "__main__":
