@@ -14,7 +14,9 @@
   counts deadline misses (a step that ends after its period) and period jitter.
   The cyclic garbage collector is off inside the loop (everything built before it is
   frozen out of its reach) and runs its youngest generation in the slack after a
-  step every :data:`GC_EVERY` steps, so a collection never lands inside a step.
+  step every :data:`GC_EVERY` steps, so a collection never lands inside a step; the
+  interpreter's switch interval is :data:`SWITCH_INTERVAL_S` (another thread holding
+  the GIL, such as the log's writer, yields it that soon when the loop wakes up).
   ``TELEOP_RT_PRIORITY=N`` (environment) asks Linux for ``SCHED_FIFO`` priority N for
   the loop's thread and N-1 for its log's writer thread (where allowed; a warning
   otherwise), so other processes on the machine no longer delay its wake-ups;
@@ -30,6 +32,7 @@ import gc
 import logging
 import math
 import os
+import sys
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -209,6 +212,8 @@ class StartMissed(TeleopError, RuntimeError):
 POLL_NS = 500_000
 #: the real-time loop runs the collector's youngest generation after every this many steps
 GC_EVERY = 64
+#: the interpreter's thread switch interval inside the real-time loop [s]
+SWITCH_INTERVAL_S = 1e-4
 
 _log = logging.getLogger(__name__)
 
@@ -280,9 +285,14 @@ def realtime_loop(node: StationNode, transport: Transport, *, time_base: TimeBas
     gc.disable()
     _fine_timer_slack()
     _realtime_priority(node)
+    # A thread holding the GIL (the log's writer building a chunk index) gives it up
+    # within this much once the loop asks for it (CPython's default is 5 ms).
+    switch = sys.getswitchinterval()
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     try:
         return _realtime_steps(node, transport, time_base, spin_s, stats)
     finally:
+        sys.setswitchinterval(switch)
         if gc_was_on:
             gc.enable()
 

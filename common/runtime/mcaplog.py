@@ -23,7 +23,7 @@ Determinism:
     file **provided chunk boundaries do not depend on time**: lockstep runs that
     compare logs by bytes must pass ``flush_interval_s=None`` (size-only chunking).
 
-Background writing (``background=True``, the station processes):
+Background writing (``background=True``, the station processes in real time):
     :meth:`McapLog.write` checks and encodes the message on the caller's thread and
     appends the bytes to a bounded queue; a writer thread adds them to the chunk and
     finishes, compresses (zstd runs outside the GIL) and writes the chunks, so the

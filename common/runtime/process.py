@@ -87,7 +87,11 @@ def run_station(role: str, scenario: Scenario, out_dir: str | Path,
     old = signal.signal(signal.SIGTERM, _on_sigterm)
     mlog = McapLog(out / f"{role}.mcap", chunk_size=scenario.log.chunk_size,
                    flush_interval_s=None if lockstep else scenario.log.flush_interval,
-                   metadata=log_metadata(scenario), background=True)
+                   metadata=log_metadata(scenario),
+                   # real time: chunks off the control thread; lockstep steps back to back,
+                   # where a second thread only contends for the GIL (measured: +10-30 %
+                   # CPU per step), so it writes in line
+                   background=not lockstep)
     node: StationNode | None = None
     sink: Any = None
     try:
