@@ -128,7 +128,9 @@ def run_station(role: str, scenario: Scenario, out_dir: str | Path,
         report = {"role": role, "clock": scenario.scenario.clock, "run_id": f"{run_id:016x}",
                   "hellos_ignored": transport.hellos_ignored, "loop": stats.as_dict(),
                   "channel": node.counters(), "safety": node.safety_counters(),
-                  "time_base": time_base.as_dict(), "node": repr(node)}
+                  "time_base": time_base.as_dict(), "node": repr(node),
+                  # background log writer: most messages queued at once, waits on a full queue
+                  "log": {"queue_peak": mlog.queue_peak, "queue_waits": mlog.queue_waits}}
         if sink is not None:
             sink.close()
             report["live"] = {"url": sink.url, "published": sink.published, "dropped": sink.dropped,
