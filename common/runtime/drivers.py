@@ -14,9 +14,7 @@
   counts deadline misses (a step that ends after its period) and period jitter.
   The cyclic garbage collector is off inside the loop (everything built before it is
   frozen out of its reach) and runs its youngest generation in the slack after a
-  step every :data:`GC_EVERY` steps, so a collection never lands inside a step; the
-  interpreter's switch interval is :data:`SWITCH_INTERVAL_S` (another thread holding
-  the GIL, such as the log's writer, yields it that soon when the loop wakes up).
+  step every :data:`GC_EVERY` steps, so a collection never lands inside a step.
   ``TELEOP_RT_PRIORITY=N`` (environment) asks Linux for ``SCHED_FIFO`` priority N for
   the loop's thread and N-1 for its log's writer thread (where allowed; a warning
   otherwise), so other processes on the machine no longer delay its wake-ups;
@@ -32,7 +30,6 @@ import gc
 import logging
 import math
 import os
-import sys
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -212,8 +209,6 @@ class StartMissed(TeleopError, RuntimeError):
 POLL_NS = 500_000
 #: the real-time loop runs the collector's youngest generation after every this many steps
 GC_EVERY = 64
-#: the interpreter's thread switch interval inside the real-time loop [s]
-SWITCH_INTERVAL_S = 1e-4
 
 _log = logging.getLogger(__name__)
 
@@ -285,14 +280,13 @@ def realtime_loop(node: StationNode, transport: Transport, *, time_base: TimeBas
     gc.disable()
     _fine_timer_slack()
     _realtime_priority(node)
-    # A thread holding the GIL (the log's writer building a chunk index) gives it up
-    # within this much once the loop asks for it (CPython's default is 5 ms).
-    switch = sys.getswitchinterval()
-    sys.setswitchinterval(SWITCH_INTERVAL_S)
+    # The interpreter's switch interval stays at CPython's 5 ms: measured with
+    # tests/test_processes.py's real-time run on the loaded 2-core machine, 0.1 ms gave
+    # 9-22 % deadline misses in 5 of 6 runs, 5 ms none over 5 % in 6 of 6 (the
+    # forced GIL hand-overs cost the loop more than the waits they cut).
     try:
         return _realtime_steps(node, transport, time_base, spin_s, stats)
     finally:
-        sys.setswitchinterval(switch)
         if gc_was_on:
             gc.enable()
 

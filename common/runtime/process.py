@@ -17,6 +17,7 @@ import argparse
 import hashlib
 import json
 import logging
+import os
 import signal
 import sys
 import time
@@ -90,8 +91,8 @@ def run_station(role: str, scenario: Scenario, out_dir: str | Path,
                    metadata=log_metadata(scenario),
                    # real time: chunks off the control thread; lockstep steps back to back,
                    # where a second thread only contends for the GIL (measured: +10-30 %
-                   # CPU per step), so it writes in line
-                   background=not lockstep)
+                   # CPU per step), so it writes in line; TELEOP_LOG_INLINE=1: in line always
+                   background=not lockstep and not os.environ.get("TELEOP_LOG_INLINE"))
     node: StationNode | None = None
     sink: Any = None
     try:
