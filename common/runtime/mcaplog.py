@@ -54,6 +54,7 @@ the caller writes in time order).
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import os
@@ -199,6 +200,19 @@ except ImportError:  # pragma: no cover - orjson is a dependency; keep a pure fa
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel, sequence, log and publish time
 
 
+class _MessageIndex(MessageIndex):
+    """mcap's MessageIndex record, written with two ``struct`` calls instead of two per
+    entry (the same bytes): a chunk's index no longer holds the GIL for a millisecond."""
+
+    def write(self, stream: Any) -> None:
+        recs = self.records
+        stream.start_record(Opcode.MESSAGE_INDEX)
+        stream.write(struct.pack("<HI", self.channel_id, len(recs) * 16))
+        if recs:
+            stream.write(struct.pack(f"<{2 * len(recs)}Q", *itertools.chain.from_iterable(recs)))
+        stream.finish_record()
+
+
 class _MessageAppender:
     """What ``mcap.writer.Writer.add_message`` does for a chunked writer whose chunks
     only we finish, in one ``struct`` call and one buffer write per message.
@@ -252,7 +266,7 @@ class _MessageAppender:
             b.message_end_time = log_time
         index = b.message_indices.get(channel_id)
         if not index:
-            index = b.message_indices[channel_id] = MessageIndex(channel_id=channel_id, records=[])
+            index = b.message_indices[channel_id] = _MessageIndex(channel_id=channel_id, records=[])
         buf = b.record_writer._buffer  # a new BytesIO after each finished chunk
         index.records.append((log_time, buf.tell()))
         b.num_messages += 1
