@@ -23,6 +23,20 @@ Determinism:
     file **provided chunk boundaries do not depend on time**: lockstep runs that
     compare logs by bytes must pass ``flush_interval_s=None`` (size-only chunking).
 
+Background writing (``background=True``, the station processes in real time):
+    :meth:`McapLog.write` checks and encodes the message on the caller's thread and
+    appends the bytes to a bounded queue; a writer thread adds them to the chunk and
+    finishes, compresses (zstd runs outside the GIL) and writes the chunks, so the
+    control loop never waits for a chunk. The writer thread makes exactly the calls
+    the caller would have made, in the same order, so the file is the same byte for
+    byte (lockstep). It drains the queue every :data:`WRITER_POLL_S` and works in
+    small batches (yielding the GIL between them); a full queue
+    (``queue_limit`` messages) makes :meth:`McapLog.write` wait for it (counted in
+    :attr:`McapLog.queue_waits`, nothing is dropped). Crash safety: a SIGKILL also loses
+    the messages still queued (at most a poll interval's worth at a normal rate).
+    Every other call (topics, metadata, flush, close) first waits for the queue to
+    drain. An error of the writer thread (e.g. a full disk) is raised by the next call.
+
 Non-finite floats:
     JSON has no NaN or infinity; such values are written as ``null`` (a strict JSON
     parser, as Foxglove's, then still reads the message). :func:`read_messages`
@@ -40,11 +54,14 @@ the caller writes in time order).
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import os
 import struct
+import threading
 import time
+from collections import deque
 from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
 from types import TracebackType
@@ -53,7 +70,7 @@ from typing import IO, Any, Literal, NamedTuple
 import numpy as np
 from mcap.exceptions import InvalidMagic, McapError
 from mcap.opcode import Opcode
-from mcap.records import Channel, Message, Metadata, Schema
+from mcap.records import Channel, Message, MessageIndex, Metadata, Schema
 from mcap.stream_reader import CRCValidationError, StreamReader
 from mcap.writer import CompressionType, Writer
 from teleop.common.errors import TeleopError
@@ -180,6 +197,90 @@ except ImportError:  # pragma: no cover - orjson is a dependency; keep a pure fa
     _orjson_dumps = None
 
 
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel, sequence, log and publish time
+
+
+class _MessageIndex(MessageIndex):
+    """mcap's MessageIndex record, written with two ``struct`` calls instead of two per
+    entry (the same bytes): a chunk's index no longer holds the GIL for a millisecond."""
+
+    def write(self, stream: Any) -> None:
+        recs = self.records
+        stream.start_record(Opcode.MESSAGE_INDEX)
+        stream.write(struct.pack("<HI", self.channel_id, len(recs) * 16))
+        if recs:
+            stream.write(struct.pack(f"<{2 * len(recs)}Q", *itertools.chain.from_iterable(recs)))
+        stream.finish_record()
+
+
+class _MessageAppender:
+    """What ``mcap.writer.Writer.add_message`` does for a chunked writer whose chunks
+    only we finish, in one ``struct`` call and one buffer write per message.
+
+    The same statistics, the same message index entries and the same record bytes as
+    the mcap writer (so the file is byte-identical; ``tests/test_lockstep_golden.py`` checks
+    it), without its per-message ``Message`` dataclass and five small writes. It
+    reaches into the writer's private state, so it is used only when that state has
+    the expected shape; otherwise :meth:`McapLog.write` calls the public
+    ``add_message``.
+    """
+
+    __slots__ = ("_builder", "_stats")
+
+    def __init__(self, writer: Writer) -> None:
+        self._stats = writer._Writer__statistics  # type: ignore[attr-defined]
+        self._builder = writer._Writer__chunk_builder  # type: ignore[attr-defined]
+        b, st = self._builder, self._stats
+        for obj, names in ((st, ("message_count", "message_start_time", "message_end_time",
+                                 "channel_message_counts")),
+                           (b, ("message_indices", "message_start_time", "message_end_time", "num_messages",
+                                "record_writer"))):
+            if not all(hasattr(obj, n) for n in names):
+                raise AttributeError(f"unexpected mcap writer internals: {type(obj).__name__}")
+        if not hasattr(b.record_writer, "_buffer"):
+            raise AttributeError("unexpected mcap RecordBuilder")
+
+    @classmethod
+    def for_writer(cls, writer: Writer) -> _MessageAppender | None:
+        try:
+            return cls(writer)
+        except AttributeError:
+            return None
+
+    def add(self, channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int) -> None:
+        st = self._stats
+        if st.message_count == 0:
+            st.message_start_time = log_time
+        elif log_time < st.message_start_time:
+            st.message_start_time = log_time
+        if log_time > st.message_end_time:
+            st.message_end_time = log_time
+        st.channel_message_counts[channel_id] += 1
+        st.message_count += 1
+        b = self._builder
+        if b.num_messages == 0:
+            b.message_start_time = log_time
+        elif log_time < b.message_start_time:
+            b.message_start_time = log_time
+        if log_time > b.message_end_time:
+            b.message_end_time = log_time
+        index = b.message_indices.get(channel_id)
+        if not index:
+            index = b.message_indices[channel_id] = _MessageIndex(channel_id=channel_id, records=[])
+        buf = b.record_writer._buffer  # a new BytesIO after each finished chunk
+        index.records.append((log_time, buf.tell()))
+        b.num_messages += 1
+        buf.write(_MESSAGE_HEAD.pack(Opcode.MESSAGE, 22 + len(data), channel_id, sequence, log_time,
+                                     publish_time))
+        buf.write(data)
+
+
+#: how often the background writer looks for queued messages [s]
+WRITER_POLL_S = 0.002
+#: messages the background writer adds before it yields the GIL to the control loop
+_WRITER_BATCH = 16
+
+
 class _Topic:
     """Writer-side state of one channel."""
 
@@ -195,7 +296,8 @@ class _Topic:
 class McapLog:
     """One MCAP file per process.
 
-    Not thread-safe: write from one thread (the station's loop).
+    Not thread-safe: write from one thread (the station's loop); with
+    ``background=True`` a writer thread of the log's own does the file work.
 
     Args:
         path: file to create (truncated if it exists).
@@ -206,6 +308,9 @@ class McapLog:
             chunking, required for byte-identical lockstep logs).
         profile: MCAP header profile.
         compression: chunk compression, ``"zstd"``, ``"lz4"`` or ``"none"``.
+        background: finish and write chunks on a writer thread (module docstring).
+        queue_limit: with ``background``: most messages queued before :meth:`write`
+            waits for the writer.
 
     Raises:
         McapLogError: a bad argument, or a metadata value that is not a string.
@@ -226,6 +331,8 @@ class McapLog:
         flush_interval_s: float | None = 0.5,
         profile: str = "teleop",
         compression: Literal["zstd", "lz4", "none"] = "zstd",
+        background: bool = False,
+        queue_limit: int = 50_000,
     ) -> None:
         self._path = Path(path)
         if not isinstance(chunk_size, int) or chunk_size <= 0:
@@ -260,13 +367,79 @@ class McapLog:
             self._file.close()
             raise
         self._writer = writer
+        #: the fast path of :meth:`write` (None: the writer's own ``add_message``)
+        self._append = None if os.environ.get("TELEOP_MCAP_SLOW") else _MessageAppender.for_writer(writer)
         self._last_chunk = time.monotonic()
+        self._queue: deque[tuple[int, int, bytes, int, int]] | None = None
+        self._queue_limit = max(1, int(queue_limit))
+        self._lock = threading.Lock()
+        self._stop = False
+        self._thread: threading.Thread | None = None
+        self._error: BaseException | None = None  # raised once by the caller's next call
+        self._failed: BaseException | None = None  # kept: close() then writes no summary
+        #: times :meth:`write` waited for a full queue (background writing)
+        self.queue_waits = 0
+        #: most messages queued at once (background writing)
+        self.queue_peak = 0
         try:
             for name, data in metadata.items():
                 self.add_metadata(name, data)
         except BaseException:
             self.close()
             raise
+        if background:
+            self._queue = deque()
+            self._thread = threading.Thread(target=self._writer_loop, name=f"mcap-writer {self._path.name}",
+                                            daemon=True)
+            self._thread.start()
+
+    @property
+    def writer_thread_id(self) -> int | None:
+        """The OS thread id of the background writer (None: no background writing)."""
+        th = self._thread
+        return th.native_id if th is not None else None
+
+    # ------------------------------------------------------------ background writer
+    def _writer_loop(self) -> None:
+        q = self._queue
+        assert q is not None
+        pop = q.popleft
+        add = self._add
+        lock = self._lock
+        while True:
+            if not q:
+                if self._stop:
+                    return
+                time.sleep(WRITER_POLL_S)
+                continue
+            try:
+                with lock:
+                    for _ in range(_WRITER_BATCH):
+                        if not q:
+                            break
+                        add(*pop())
+            except BaseException as exc:  # noqa: BLE001 - handed to the caller's thread
+                self._error = self._failed = exc
+                q.clear()
+                return
+            time.sleep(0)  # let the control loop have the GIL between batches
+
+    def _raise_writer_error(self) -> None:
+        err = self._error
+        if err is not None:
+            self._error = None
+            raise McapLogError(self._path, f"background writer failed: {type(err).__name__}: {err}") from err
+
+    def _sync(self) -> None:
+        """Waits until the writer thread has written every queued message."""
+        q = self._queue
+        if q is None:
+            return
+        while q and self._error is None and self._thread is not None and self._thread.is_alive():
+            time.sleep(WRITER_POLL_S / 4)
+        with self._lock:  # the last batch is done too
+            pass
+        self._raise_writer_error()
 
     def __repr__(self) -> str:
         state = "closed" if self._writer is None else "open"
@@ -317,6 +490,7 @@ class McapLog:
                 )
             if name == _LOG_TIME:
                 raise McapLogError(self._path, f"topic {topic!r}: field name {name!r} is reserved")
+        self._sync()
         if topic in self._topics:
             if self._topics[topic].properties != props:
                 raise McapLogError(
@@ -394,13 +568,39 @@ class McapLog:
             data = text.encode()
         sequence = entry.sequence
         entry.sequence = (sequence + 1) & 0xFFFFFFFF
-        writer.add_message(entry.channel_id, log_time_ns, data, publish_time_ns, sequence)
+        q = self._queue
+        if q is None:
+            self._add(entry.channel_id, log_time_ns, data, publish_time_ns, sequence)
+            return
+        if self._error is not None:
+            self._raise_writer_error()
+        q.append((entry.channel_id, log_time_ns, data, publish_time_ns, sequence))
+        n = len(q)
+        if n > self.queue_peak:
+            self.queue_peak = n
+            if n > self._queue_limit:
+                self._wait_for_room()
+
+    def _wait_for_room(self) -> None:
+        q = self._queue
+        assert q is not None
+        self.queue_waits += 1
+        while len(q) > self._queue_limit // 2 and self._error is None:
+            time.sleep(WRITER_POLL_S / 4)
+        self._raise_writer_error()
+
+    def _add(self, channel_id: int, log_time_ns: int, data: bytes, publish_time_ns: int, sequence: int) -> None:
+        """Adds one encoded message to the open chunk; finishes the chunk when due."""
+        if self._append is not None:
+            self._append.add(channel_id, log_time_ns, data, publish_time_ns, sequence)
+        else:
+            self._open_writer().add_message(channel_id, log_time_ns, data, publish_time_ns, sequence)
         self._pending += _MESSAGE_OVERHEAD + len(data)
         if self._pending > self._chunk_size or (
             self._flush_interval_s is not None
             and time.monotonic() - self._last_chunk >= self._flush_interval_s
         ):
-            self.flush()
+            self._flush()
 
     def _fields_error(self, topic: str, entry: _Topic, payload: Mapping[str, Any]) -> McapLogError:
         missing = sorted(entry.fields - payload.keys())
@@ -433,6 +633,7 @@ class McapLog:
             McapLogError: a non-string key or value, or a closed log.
         """
         writer = self._open_writer()
+        self._sync()
         for key, value in data.items():
             if not isinstance(key, str) or not isinstance(value, str):
                 raise McapLogError(
@@ -444,27 +645,43 @@ class McapLog:
         self._file.flush()  # the record is outside any chunk: push it out now
 
     def flush(self) -> None:
-        """Finishes the open chunk (if it holds a message) and flushes the file to the OS.
+        """Finishes the open chunk (if it holds a message) and flushes the file to the OS
+        (with background writing: once every message queued so far is in it).
 
         Raises:
             McapLogError: the log is closed.
         """
+        self._open_writer()
+        self._sync()
+        self._flush()
+
+    def _flush(self) -> None:
         self._open_writer().flush()  # public mcap API: finish chunk + stream.flush()
         self._pending = 0
         self._last_chunk = time.monotonic()
 
     def close(self) -> None:
-        """Finishes the last chunk, writes the summary and footer, closes the file.
+        """Writes what is queued, finishes the last chunk, writes the summary and
+        footer, closes the file.
 
         Idempotent.
+
+        Raises:
+            McapLogError: the background writer had failed (the file is closed all the same).
         """
+        thread, self._thread = self._thread, None
+        if thread is not None:
+            self._stop = True
+            thread.join()
         writer, self._writer = self._writer, None
         if writer is None:
             return
         try:
-            writer.finish()
+            if self._failed is None:
+                writer.finish()
         finally:
             self._file.close()
+        self._raise_writer_error()
 
     def __enter__(self) -> McapLog:
         return self

@@ -17,6 +17,7 @@ import argparse
 import hashlib
 import json
 import logging
+import os
 import signal
 import sys
 import time
@@ -88,7 +89,11 @@ def run_station(role: str, scenario: Scenario, out_dir: str | Path,
     old = signal.signal(signal.SIGTERM, _on_sigterm)
     mlog = McapLog(out / f"{role}.mcap", chunk_size=scenario.log.chunk_size,
                    flush_interval_s=None if lockstep else scenario.log.flush_interval,
-                   metadata=log_metadata(scenario))
+                   metadata=log_metadata(scenario),
+                   # real time: chunks off the control thread; lockstep steps back to back,
+                   # where a second thread only contends for the GIL (measured: +10-30 %
+                   # CPU per step), so it writes in line; TELEOP_LOG_INLINE=1: in line always
+                   background=not lockstep and not os.environ.get("TELEOP_LOG_INLINE"))
     node: StationNode | None = None
     sink: Any = None
     try:
@@ -126,7 +131,9 @@ def run_station(role: str, scenario: Scenario, out_dir: str | Path,
         report = {"role": role, "clock": scenario.scenario.clock, "run_id": f"{run_id:016x}",
                   "hellos_ignored": transport.hellos_ignored, "loop": stats.as_dict(),
                   "channel": node.counters(), "safety": node.safety_counters(),
-                  "time_base": time_base.as_dict(), "node": repr(node)}
+                  "time_base": time_base.as_dict(), "node": repr(node),
+                  # background log writer: most messages queued at once, waits on a full queue
+                  "log": {"queue_peak": mlog.queue_peak, "queue_waits": mlog.queue_waits}}
         if sink is not None:
             sink.close()
             report["live"] = {"url": sink.url, "published": sink.published, "dropped": sink.dropped,
