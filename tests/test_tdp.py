@@ -37,7 +37,7 @@ FIG45 = ["slave.environment.stiffness=6e5", "slave.environment.damping=5e3"]
 #: the press script holds from 2.0 s to 7.0 s; the first impact is at 1.41 s
 #: (tdp at Ke = 6e5, seed 1 settles by 3.3 s)
 HOLD = (3.5, 7.0)
-SEC46 = TdpParams(Mm=0.2, Dm=20.0, Km=0.0, Ds=6.0, kp=1.0, kf=1.0)
+SEC46 = TdpParams(Mm=0.2, Dm=20.0, Km=0.0, Ds=6.0, kp=1.0, kf=1.0, Ks=40.0)
 
 
 def _run(*overrides: str, log_dir: Path | None = None) -> InprocRun:
@@ -70,6 +70,13 @@ def test_registry_and_config() -> None:
     ("scheme.local_dissipation=\"yes\"", "scheme.local_dissipation"),
     ("scheme.force_cap_tau=-0.01", "scheme.force_cap_tau"),
     ("scheme.inelastic_stop=1", "scheme.inelastic_stop"),
+    ("scheme.hold_band=1.0", "scheme.hold_band"),
+    ("scheme.hold_tau=0", "scheme.hold_tau"),
+    ("scheme.hold_max_rate=-0.01", "scheme.hold_max_rate"),
+    ("scheme.hold_matching=0", "scheme.hold_matching"),
+    ("scheme.return_damping=0", "scheme.return_damping"),
+    ("scheme.return_tau=-1", "scheme.return_tau"),
+    ("scheme.return_max_rate=nan", "scheme.return_max_rate"),
 ])
 def test_bad_config_names_the_key(override: str, key: str) -> None:
     with pytest.raises(ConfigError) as err:
@@ -248,6 +255,69 @@ def test_master_caps_only_lower_the_force() -> None:
     assert hold.ledger.observer >= -1e-15 and hold.ledger.E_diss == pytest.approx(0.0, abs=1e-15)
 
 
+def test_slave_hold_step_earns_credit() -> None:
+    """While the master renders less than (1 - hold_band) of the contact force, a
+    still slave reference retreats along F_e at deficit / (k_p K_s hold_tau), at most
+    hold_max_rate: the contact does work on the port (input energy, credited one
+    step late), which the master may spend; the slave's own observer is untouched.
+    Within the band it stands still."""
+    dt = 0.004
+    port = TdpSlavePort(SEC46, 1, dt)
+
+    def msg(F_ed: float) -> Message:  # a still master: F_h = F_ed, so a_m^d = 0 (4.12)
+        return Message(MASTER_STATE, 0, 0, 0.0, 0, {"x_m": np.array([0.19]), "v_m": np.zeros(1),
+                                                    "F_h": np.array([F_ed]), "F_ed": np.array([F_ed]),
+                                                    "E_in": 0.0, "E_out": 0.0})
+
+    view = SlaveView(np.array([0.1006]), np.zeros(1), np.array([3.5]))
+    ref = port.reference(msg(1.0), True, view, dt)
+    # deficit 0.8 * 3.5 - 1.0 = 1.8 N: 1.8 / (1 * 40 * 0.5) = 0.09 m/s, capped at 0.005 m/s
+    np.testing.assert_allclose(ref.v_md, [-0.005], rtol=1e-12)
+    assert port.ledger.E_in == 0.0 and port.ledger.E_out == 0.0  # credited one step late
+    port.reference(msg(1.0), True, view, dt)
+    assert port.ledger.E_in == pytest.approx(3.5 * 0.005 * dt, rel=1e-12)  # F_e . e' dt
+    assert port.E_hold == pytest.approx(2 * 3.5 * 0.005 * dt, rel=1e-12)
+    assert port.ledger.observer == 0.0 and port.ledger.E_diss == 0.0
+    assert port.offset[0] == pytest.approx(2 * 0.005 * dt, rel=1e-12)
+    # within the band (the master renders 2.9 N >= 0.8 * 3.5 N) nothing retreats
+    still = TdpSlavePort(TdpParams(**{**SEC46.__dict__, "drift_compensation": False}), 1, dt)
+    ref = still.reference(msg(2.9), True, view, dt)
+    np.testing.assert_array_equal(ref.v_md, [0.0])
+    assert still.E_hold == 0.0
+
+
+def test_master_returns_only_with_credit() -> None:
+    """A still master held against a larger force: with an empty observer it gets
+    the operator's push and stays still; with credit it is pushed back, at no more
+    than the return rate excess / return_damping (the excess of the low-passed force
+    over what holds the master still), rendering at most the received force, with
+    the observer kept >= 0."""
+    p, dt = SEC46, 1e-3
+    for credit in (0.0, 0.05):
+        port = TdpMasterPort(p, 1, dt)
+        port._F_lp[:] = 3.5  # a settled force
+        msg = Message(SLAVE_STATE, 0, 0, 0.0, 0, {"x_s": np.array([0.1]), "v_s": np.zeros(1),
+                                                   "F_e": np.array([3.5]), "E_in": credit, "E_out": 0.0})
+        x, v, F_h = 0.19, 0.0, 3.0
+        vs, Fs = [], []
+        for _ in range(300):
+            F = port.feedback(msg, True, MasterView(np.array([x]), np.array([v]), np.array([F_h]),
+                                                    np.zeros(1)), dt)[0]
+            v += dt / p.Mm * (F_h - p.Dm * v - p.Km * x - p.kf * F)  # (4.5), as the port predicts
+            x += v * dt
+            vs.append(v)
+            Fs.append(F)
+            assert port.ledger.observer >= -1e-15 and 0.0 <= F <= 3.5
+        if credit == 0.0:
+            assert max(abs(u) for u in vs) < 1e-12 and Fs[-1] == pytest.approx(F_h, rel=1e-12)
+        else:
+            # settles where v_ret = (3.5 - (F_h + D_m |v|)) / 100: |v| = 0.5 / 120 m/s
+            assert min(vs) >= -0.5 / 100 - 1e-12
+            assert vs[-1] == pytest.approx(-0.5 / 120, rel=1e-3)
+            assert F_h < Fs[-1] < 3.5
+            assert port.ledger.E_out > 0.0  # the return spent credit
+
+
 # ------------------------------------------------------------- Fig. 4.5 reproduction
 
 
@@ -293,7 +363,7 @@ def test_fig45_both_stable(fig45: dict[str, InprocRun]) -> None:
     ok, lo, hi = _holds_contact(fig45["llewellyn"])
     assert ok, (lo, hi)  # measured F_e in [3.528, 3.531] N
     ok, lo, hi = _holds_contact(fig45["tdp"])
-    assert ok, (lo, hi)  # measured F_e in [3.230, 3.230] N
+    assert ok, (lo, hi)  # measured F_e in [2.854, 2.859] N
     ok, lo, hi = _holds_contact(fig45["none"])
     assert not ok and hi > 100.0  # measured: contact lost, F_e up to 476 N
     for name in ("llewellyn", "tdp"):  # the slave follows the master back at the end
@@ -303,11 +373,12 @@ def test_fig45_both_stable(fig45: dict[str, InprocRun]) -> None:
 
 @pytest.mark.parametrize("seed", [2, 9])
 def test_fig45_tdp_stable_other_seeds(seed: int) -> None:
-    """Other delay seeds: measured F_e in [3.629, 3.629] and [3.797, 3.797] N (seeds
-    1-9 all hold). Seed 9 lost contact through the hold when the master controller
-    first took the largest feasible scaling alone: an aliased force sample then
-    bounced the master back elastically; the inelastic stop and the force cap
-    prevent that."""
+    """Other delay seeds: measured F_e in [3.191, 3.216] and [3.291, 3.307] N (seeds
+    1-9 all hold, spreads 0.004-0.095 N; with the still master alone, before the hold
+    step and the damped return, 3.629 and 3.797 N with no spread). Seed 9 lost
+    contact through the hold when the master controller first took the largest
+    feasible scaling alone: an aliased force sample then bounced the master back
+    elastically; the inelastic stop and the force cap prevent that."""
     ok, lo, hi = _holds_contact(_run(*FIG45, "scheme.name=tdp", f"scenario.seed={seed}"))
     assert ok, (lo, hi)
 
@@ -315,31 +386,32 @@ def test_fig45_tdp_stable_other_seeds(seed: int) -> None:
 @pytest.mark.parametrize("seed", [1, 2])
 @pytest.mark.parametrize("wall", [("6000", "50"), ("6e5", "5e3")])
 def test_tdp_renders_the_held_contact(seed: int, wall: tuple[str, str]) -> None:
-    """Issue 11: in a steady hold the master controller passes the largest feasible
-    force, so the operator feels the contact: the master stands still and the
-    feedback equals the operator's push (the most a still master with an empty
-    observer may get), not zero; the observers stay >= 0 and a still master costs
-    no dissipation. Measured hold fidelity (mean F_fb / mean F_e, 3.5-7 s): 0.362,
-    0.761 at Ke = 6000 and 0.143, 0.040 at 6e5 (seeds 1, 2); mostly below the issue's
-    0.5 target (see the "Hold" note in teleop.channel.schemes.tdp). Before the fix
-    it was 0.000 in all four."""
+    """Issue 11: in a steady hold the operator feels the contact. The slave's hold
+    step retreats its reference while the master renders less than the slave feels
+    (input energy at the slave port, credit for the master); the master spends the
+    credit on a damped return that renders more than the operator's push. Measured
+    hold fidelity (mean F_fb / mean F_e, 3.5-7 s): 0.996, 0.871 at Ke = 6000 and
+    0.995, 0.988 at 6e5 (seeds 1, 2); it was 0.362, 0.761 and 0.143, 0.040 with the
+    still master alone, 0.000 before the largest feasible scaling. The contact is
+    held without chatter (F_e spread in the hold below 0.03 N, measured 5e-5 to 0.025 N),
+    and the observers stay >= 0."""
     r = _run(f"slave.environment.stiffness={wall[0]}", f"slave.environment.damping={wall[1]}",
              "scheme.name=tdp", f"scenario.seed={seed}")
     m = r.master.recorder.columns("/master/state")
     s = r.slave.recorder.columns("/slave/state")
-    ms = r.master.recorder.columns("/scheme")
-    hold_m = (m["t"] >= 3.5) & (m["t"] <= HOLD[1])
-    hold_s = (s["t"] >= 3.5) & (s["t"] <= HOLD[1])
+    ss = r.slave.recorder.columns("/scheme")
+    hold_m = (m["t"] >= HOLD[0]) & (m["t"] <= HOLD[1])
+    hold_s = (s["t"] >= HOLD[0]) & (s["t"] <= HOLD[1])
     assert s["contact"][hold_s].all()
-    F_fb, F_h = m["F_fb"][hold_m, 0], m["F_h"][hold_m, 0]
-    assert np.abs(m["v_m"][hold_m, 0]).max() < 1e-9  # a still master
-    np.testing.assert_allclose(F_fb, F_h, rtol=0, atol=1e-9)  # all the force it may take
-    fidelity = F_fb.mean() / s["F_e"][hold_s, 0].mean()
-    assert fidelity > 0.005
-    w = (ms["t"] >= 3.5) & (ms["t"] <= HOLD[1])
-    assert ms["E_diss"][w][-1] - ms["E_diss"][w][0] < 1e-12  # nothing dissipated while still
+    F_e = s["F_e"][hold_s, 0]
+    assert F_e.max() - F_e.min() < 0.03 and F_e.min() > 1.5  # a steady contact, no chatter
+    fidelity = m["F_fb"][hold_m, 0].mean() / F_e.mean()
+    assert fidelity >= 0.5
+    assert ss["E_hold"][-1] > 0.0  # the slave's hold step earned the master's credit
     for node in (r.master, r.slave):
-        assert node.recorder.columns("/scheme")["E_obs"].min() >= -1e-12
+        sc = node.recorder.columns("/scheme")
+        assert sc["E_obs"].min() >= -1e-12
+        assert np.all(np.diff(sc["E_diss"]) >= 0.0)
 
 
 def test_fig45_tdp_observers(fig45: dict[str, InprocRun]) -> None:
@@ -348,7 +420,7 @@ def test_fig45_tdp_observers(fig45: dict[str, InprocRun]) -> None:
         sc = node.recorder.columns("/scheme")
         assert sc["E_obs"].min() >= -1e-12  # measured -3.6e-18
         assert np.all(np.diff(sc["E_diss"]) >= 0.0)
-        # measured E_diss: 0.224 J master, 0.377 J slave
+        # measured E_diss: 0.169 J master, 0.377 J slave
         assert sc["E_diss"][-1] > 0.1
     ms = fig45["tdp"].master.recorder.columns("/scheme")
     assert ms["alpha"].max() == 1.0 and ms["alpha"].min() == 0.0
@@ -356,9 +428,10 @@ def test_fig45_tdp_observers(fig45: dict[str, InprocRun]) -> None:
 
 def test_fig45_tdp_lowers_force_feedback(fig45: dict[str, InprocRun]) -> None:
     """TDP meets (4.40) by lowering the force feedback (Fig. 4.5): over the contact
-    (first impact to the end of the hold) its mean is 0.452 N against llewellyn's
-    3.365 N; in the hold (3.5-7 s) 0.463 N against 3.529 N (lowered, no longer
-    removed)."""
+    (first impact to the end of the hold) its mean is 2.312 N against llewellyn's
+    3.365 N; in the hold (3.5-7 s) 2.841 N against 3.529 N (lowered, not removed:
+    the slave presses less, 2.856 N, and the operator feels nearly all of it). With
+    the still master alone (no hold step, no return) these were 0.452 N and 0.463 N."""
     def mean_feedback(r: InprocRun) -> tuple[float, float]:
         m = r.master.recorder.columns("/master/state")
         s = r.slave.recorder.columns("/slave/state")
@@ -370,8 +443,8 @@ def test_fig45_tdp_lowers_force_feedback(fig45: dict[str, InprocRun]) -> None:
     lle, lle_hold = mean_feedback(fig45["llewellyn"])
     tdp, tdp_hold = mean_feedback(fig45["tdp"])
     assert lle == pytest.approx(3.365, abs=0.05) and lle_hold == pytest.approx(3.529, abs=0.01)
-    assert tdp < 0.5 * lle
-    assert 0.02 * lle_hold < tdp_hold < 0.5 * lle_hold
+    assert tdp < 0.8 * lle
+    assert 0.5 * lle_hold < tdp_hold < 0.9 * lle_hold
 
 
 def test_fig45_true_energy(fig45: dict[str, InprocRun]) -> None:
@@ -388,10 +461,10 @@ def test_fig45_true_energy(fig45: dict[str, InprocRun]) -> None:
 
 def test_drift_compensation(fig45: dict[str, InprocRun]) -> None:
     """After the contact episode (master back at rest at 0 from 8.5 s) the slave's
-    offset from the master is 1.4e-4 m with drift compensation and 1.4e-2 m without
+    offset from the master is 3.2e-4 m with drift compensation and 2.5e-2 m without
     it. (Before the master controller's inelastic stop and force cap, the lightly
     pressed slave without drift compensation also chattered through the hold; it
-    now holds, at a 3.24 N contact force against 3.23 N with it.)"""
+    now holds, at 2.72-2.76 N against 2.85-2.86 N with it.)"""
     def offset(r: InprocRun) -> float:
         m = r.master.recorder.columns("/master/state")
         s = r.slave.recorder.columns("/slave/state")
@@ -400,11 +473,12 @@ def test_drift_compensation(fig45: dict[str, InprocRun]) -> None:
         return float(np.abs(s["x_s"][w, 0] - x_m).mean())
 
     on, off = offset(fig45["tdp"]), offset(fig45["tdp_no_drift"])
-    assert on < 5e-4  # measured 1.4e-4 m
-    assert off > 5e-3  # measured 1.4e-2 m
+    assert on < 5e-4  # measured 3.2e-4 m
+    assert off > 5e-3  # measured 2.5e-2 m
     drift_on = fig45["tdp"].slave.recorder.columns("/scheme")["drift"]
     drift_off = fig45["tdp_no_drift"].slave.recorder.columns("/scheme")["drift"]
-    assert drift_on.max() > 5e-3 and drift_on[-1] < 1e-4  # built up (17.7 mm), then paid back
+    # built up (21.6 mm, the hold step's retreat included), then paid back to 0.19 mm
+    assert drift_on.max() > 5e-3 and drift_on[-1] < 0.02 * drift_on.max()
     assert drift_off[-1] > 5e-3
 
 

@@ -212,6 +212,7 @@ class TdpParams:
     Ds: float
     kp: float
     kf: float
+    Ks: float
     force_threshold: float = 1e-3
     drift_compensation: bool = True
     drift_gain: float = 2.0
@@ -219,6 +220,13 @@ class TdpParams:
     local_dissipation: bool = False
     inelastic_stop: bool = True
     force_cap_tau: float = 0.05
+    hold_matching: bool = True
+    hold_tau: float = 0.5
+    hold_band: float = 0.2
+    hold_max_rate: float = 0.005
+    return_tau: float = 0.1
+    return_max_rate: float = 0.02
+    return_damping: float = 100.0
 
 
 class EnergyLedger:
@@ -431,9 +439,18 @@ class TdpMasterPort(_LedgerPort, MasterPort):
         if g <= 0.0 or F2 <= _TINY:
             return g
         caps = []
-        if p.inelastic_stop:  # k_f g F may at most stop the master: F . v_end(g) >= 0
+        if p.inelastic_stop:  # k_f g F may at most stop the master: F . v_end(g) >= -|F| v_ret
             v_end = 2.0 * self._u - view.v
-            caps.append(float(F @ v_end) / (2.0 * self._s * F2))
+            v_ret = 0.0
+            if p.return_tau > 0.0:
+                Fn = math.sqrt(F2)
+                free = view.F_h - p.Dm * view.v - p.Km * view.x  # what holds the master still
+                excess = max(float(F @ (self._F_lp - free)) / Fn, 0.0)
+                v_ret = min(max(self.ledger.observer, 0.0) / (p.return_tau * Fn), p.return_max_rate,
+                            excess / p.return_damping)
+                # a master moving into the force is still stopped inelastically first
+                v_ret = max(v_ret - max(float(F @ view.v) / Fn, 0.0), 0.0)
+            caps.append((float(F @ v_end) + math.sqrt(F2) * v_ret) / (2.0 * self._s * F2))
         if p.force_cap_tau > 0.0:
             caps.append(float(F @ self._F_lp) / F2)
         q2, q1, q0 = q
@@ -459,7 +476,7 @@ class TdpSlavePort(_LedgerPort, SlavePort):
         offset: the reference offset e [m] (master units), shape (dof,).
     """
 
-    internal_fields = ("E_in", "E_out", "E_obs", "E_diss", "E_nc", "E_drift", "peer_E_in", "beta",
+    internal_fields = ("E_in", "E_out", "E_obs", "E_diss", "E_nc", "E_drift", "E_hold", "peer_E_in", "beta",
                        "drift")
 
     def __init__(self, params: TdpParams, dof: int, dt: float) -> None:
@@ -469,6 +486,7 @@ class TdpSlavePort(_LedgerPort, SlavePort):
         self._Dl = params.Ds if params.local_dissipation else 0.0
         self.offset = np.zeros(dof)
         self.E_drift = 0.0
+        self.E_hold = 0.0
         self.beta = 0.0
         self._x_end: np.ndarray | None = None
         self._pending: tuple[np.ndarray, np.ndarray, float] | None = None
@@ -488,6 +506,8 @@ class TdpSlavePort(_LedgerPort, SlavePort):
         v_ch = v_in + jump / dt  # the reference's whole motion this step, per dt
         F = view.F_e
         self._credit(F, dt)
+        Fn = math.sqrt(float(F @ F))
+        deficit = (1.0 - p.hold_band) * Fn - float(F @ F_edd) / Fn if Fn > _TINY else 0.0
         a = view.v - kp * v_in  # x~' under the unmodified reference
         Fa, Fv, F2 = float(F @ a), float(F @ v_ch), float(F @ F)
 
@@ -506,6 +526,11 @@ class TdpSlavePort(_LedgerPort, SlavePort):
             edot = (beta * Fv / F2) * F
             pw = power(edot)
             led.E_diss += max(pw - p0, 0.0) * dt
+        elif p.hold_matching and Fn > max(p.force_threshold, _TINY) and deficit > 0.0:
+            rate = min(deficit / (kp * p.Ks * p.hold_tau), p.hold_max_rate)
+            edot = (rate / Fn) * F
+            pw = power(edot)
+            self.E_hold += max(pw - p0, 0.0) * dt
         elif p.drift_compensation and self.offset.any():
             e_norm = float(np.linalg.norm(self.offset))
             rate = min(p.drift_gain * e_norm, p.drift_max_rate, e_norm / dt)
@@ -537,12 +562,13 @@ class TdpSlavePort(_LedgerPort, SlavePort):
         self._pending = None
 
     def internals(self) -> dict[str, float]:
-        return {**self.ledger.internals(), "E_drift": self.E_drift, "beta": self.beta,
+        return {**self.ledger.internals(), "E_drift": self.E_drift, "E_hold": self.E_hold, "beta": self.beta,
                 "drift": float(np.linalg.norm(self.offset))}
 
 
 _KEYS = ("force_threshold", "drift_compensation", "drift_gain", "drift_max_rate", "local_dissipation",
-         "inelastic_stop", "force_cap_tau")
+         "inelastic_stop", "force_cap_tau", "hold_matching", "hold_tau", "hold_max_rate", "return_tau",
+         "return_max_rate", "return_damping", "hold_band")
 
 
 class TdpScheme(Scheme):
@@ -571,17 +597,19 @@ class TdpScheme(Scheme):
         if extra:
             raise ConfigError(f"scheme.{extra[0]}", f"unknown key for scheme 'tdp'; known: {', '.join(_KEYS)}")
         kw: dict[str, Any] = {}
-        for key in ("force_threshold", "force_cap_tau"):
+        for key in ("force_threshold", "force_cap_tau", "return_tau", "return_max_rate"):
             if key in table:
                 kw[key] = number(table[key], f"scheme.{key}", lo=0.0)
-        for key in ("drift_gain", "drift_max_rate"):
+        if "hold_band" in table:
+            kw["hold_band"] = number(table["hold_band"], "scheme.hold_band", lo=0.0, hi=1.0, hi_open=True)
+        for key in ("drift_gain", "drift_max_rate", "hold_tau", "hold_max_rate", "return_damping"):
             if key in table:
                 kw[key] = number(table[key], f"scheme.{key}", lo=0.0, lo_open=True, allow_inf=True)
-        for key in ("drift_compensation", "local_dissipation", "inelastic_stop"):
+        for key in ("drift_compensation", "local_dissipation", "inelastic_stop", "hold_matching"):
             if key in table:
                 kw[key] = boolean(table[key], f"scheme.{key}")
         imp = scenario.impedance
-        return cls(TdpParams(Mm=imp.Mm, Dm=imp.Dm, Km=imp.Km, Ds=imp.Ds, kp=imp.kp, kf=imp.kf, **kw))
+        return cls(TdpParams(Mm=imp.Mm, Dm=imp.Dm, Km=imp.Km, Ds=imp.Ds, kp=imp.kp, kf=imp.kf, Ks=imp.Ks, **kw))
 
     def describe(self) -> dict[str, Any]:
         return {"name": self.name, **{k: v for k, v in asdict(self.params).items() if k in _KEYS}}
