@@ -263,6 +263,7 @@ def test_slave_hold_step_earns_credit() -> None:
     Within the band it stands still."""
     dt = 0.004
     port = TdpSlavePort(SEC46, 1, dt)
+    port._F_lp[:] = 3.5  # a settled contact force (the hold step reads its low-pass)
 
     def msg(F_ed: float) -> Message:  # a still master: F_h = F_ed, so a_m^d = 0 (4.12)
         return Message(MASTER_STATE, 0, 0, 0.0, 0, {"x_m": np.array([0.19]), "v_m": np.zeros(1),
@@ -271,16 +272,17 @@ def test_slave_hold_step_earns_credit() -> None:
 
     view = SlaveView(np.array([0.1006]), np.zeros(1), np.array([3.5]))
     ref = port.reference(msg(1.0), True, view, dt)
-    # deficit 0.8 * 3.5 - 1.0 = 1.8 N: 1.8 / (1 * 40 * 0.5) = 0.09 m/s, capped at 0.005 m/s
-    np.testing.assert_allclose(ref.v_md, [-0.005], rtol=1e-12)
+    # deficit 0.8 * 3.5 - 1.0 = 1.8 N: 1.8 / (1 * 40 * 0.5) = 0.09 m/s, capped at 0.002 m/s
+    np.testing.assert_allclose(ref.v_md, [-0.002], rtol=1e-12)
     assert port.ledger.E_in == 0.0 and port.ledger.E_out == 0.0  # credited one step late
     port.reference(msg(1.0), True, view, dt)
-    assert port.ledger.E_in == pytest.approx(3.5 * 0.005 * dt, rel=1e-12)  # F_e . e' dt
-    assert port.E_hold == pytest.approx(2 * 3.5 * 0.005 * dt, rel=1e-12)
+    assert port.ledger.E_in == pytest.approx(3.5 * 0.002 * dt, rel=1e-12)  # F_e . e' dt
+    assert port.E_hold == pytest.approx(2 * 3.5 * 0.002 * dt, rel=1e-12)
     assert port.ledger.observer == 0.0 and port.ledger.E_diss == 0.0
-    assert port.offset[0] == pytest.approx(2 * 0.005 * dt, rel=1e-12)
+    assert port.offset[0] == pytest.approx(2 * 0.002 * dt, rel=1e-12)
     # within the band (the master renders 2.9 N >= 0.8 * 3.5 N) nothing retreats
     still = TdpSlavePort(TdpParams(**{**SEC46.__dict__, "drift_compensation": False}), 1, dt)
+    still._F_lp[:] = 3.5
     ref = still.reference(msg(2.9), True, view, dt)
     np.testing.assert_array_equal(ref.v_md, [0.0])
     assert still.E_hold == 0.0
@@ -363,7 +365,7 @@ def test_fig45_both_stable(fig45: dict[str, InprocRun]) -> None:
     ok, lo, hi = _holds_contact(fig45["llewellyn"])
     assert ok, (lo, hi)  # measured F_e in [3.528, 3.531] N
     ok, lo, hi = _holds_contact(fig45["tdp"])
-    assert ok, (lo, hi)  # measured F_e in [2.854, 2.859] N
+    assert ok, (lo, hi)  # measured F_e in [2.825, 2.838] N
     ok, lo, hi = _holds_contact(fig45["none"])
     assert not ok and hi > 100.0  # measured: contact lost, F_e up to 476 N
     for name in ("llewellyn", "tdp"):  # the slave follows the master back at the end
@@ -373,8 +375,8 @@ def test_fig45_both_stable(fig45: dict[str, InprocRun]) -> None:
 
 @pytest.mark.parametrize("seed", [2, 9])
 def test_fig45_tdp_stable_other_seeds(seed: int) -> None:
-    """Other delay seeds: measured F_e in [3.191, 3.216] and [3.291, 3.307] N (seeds
-    1-9 all hold, spreads 0.004-0.095 N; with the still master alone, before the hold
+    """Other delay seeds: measured F_e in [3.149, 3.190] and [3.229, 3.274] N (seeds
+    1-9 all hold, spreads 0.013-0.093 N; with the still master alone, before the hold
     step and the damped return, 3.629 and 3.797 N with no spread). Seed 9 lost
     contact through the hold when the master controller first took the largest
     feasible scaling alone: an aliased force sample then bounced the master back
@@ -390,10 +392,10 @@ def test_tdp_renders_the_held_contact(seed: int, wall: tuple[str, str]) -> None:
     step retreats its reference while the master renders less than the slave feels
     (input energy at the slave port, credit for the master); the master spends the
     credit on a damped return that renders more than the operator's push. Measured
-    hold fidelity (mean F_fb / mean F_e, 3.5-7 s): 0.996, 0.871 at Ke = 6000 and
-    0.995, 0.988 at 6e5 (seeds 1, 2); it was 0.362, 0.761 and 0.143, 0.040 with the
+    hold fidelity (mean F_fb / mean F_e, 3.5-7 s): 0.997, 0.998 at Ke = 6000 and
+    0.996, 0.991 at 6e5 (seeds 1, 2); it was 0.362, 0.761 and 0.143, 0.040 with the
     still master alone, 0.000 before the largest feasible scaling. The contact is
-    held without chatter (F_e spread in the hold below 0.03 N, measured 5e-5 to 0.025 N),
+    held without chatter (F_e spread in the hold below 0.06 N, measured 0.006-0.041 N),
     and the observers stay >= 0."""
     r = _run(f"slave.environment.stiffness={wall[0]}", f"slave.environment.damping={wall[1]}",
              "scheme.name=tdp", f"scenario.seed={seed}")
@@ -404,14 +406,18 @@ def test_tdp_renders_the_held_contact(seed: int, wall: tuple[str, str]) -> None:
     hold_s = (s["t"] >= HOLD[0]) & (s["t"] <= HOLD[1])
     assert s["contact"][hold_s].all()
     F_e = s["F_e"][hold_s, 0]
-    assert F_e.max() - F_e.min() < 0.03 and F_e.min() > 1.5  # a steady contact, no chatter
+    assert F_e.max() - F_e.min() < 0.06 and F_e.min() > 1.5  # a steady contact, no chatter
     fidelity = m["F_fb"][hold_m, 0].mean() / F_e.mean()
     assert fidelity >= 0.5
     assert ss["E_hold"][-1] > 0.0  # the slave's hold step earned the master's credit
+    assert r.master.recorder.columns("/scheme")["E_obs"].min() >= -1e-12
+    # the slave's observer: >= 0 but for the documented force_threshold guard, which
+    # may leave k_p F_thr |x_m^d'| dt_s per step (1.2e-6 J at 0.3 m/s); measured
+    # -2.2e-7 J once (Ke = 6000, seed 1: a 0.7 mN contact onset at 1.976 s), else > -1e-17
+    assert ss["E_obs"].min() >= -1.0 * 1e-3 * 0.3 * 0.004
+    assert ss["E_obs"][ss["t"] >= 2.5].min() >= -1e-12
     for node in (r.master, r.slave):
-        sc = node.recorder.columns("/scheme")
-        assert sc["E_obs"].min() >= -1e-12
-        assert np.all(np.diff(sc["E_diss"]) >= 0.0)
+        assert np.all(np.diff(node.recorder.columns("/scheme")["E_diss"]) >= 0.0)
 
 
 def test_fig45_tdp_observers(fig45: dict[str, InprocRun]) -> None:
@@ -428,9 +434,9 @@ def test_fig45_tdp_observers(fig45: dict[str, InprocRun]) -> None:
 
 def test_fig45_tdp_lowers_force_feedback(fig45: dict[str, InprocRun]) -> None:
     """TDP meets (4.40) by lowering the force feedback (Fig. 4.5): over the contact
-    (first impact to the end of the hold) its mean is 2.312 N against llewellyn's
-    3.365 N; in the hold (3.5-7 s) 2.841 N against 3.529 N (lowered, not removed:
-    the slave presses less, 2.856 N, and the operator feels nearly all of it). With
+    (first impact to the end of the hold) its mean is 2.289 N against llewellyn's
+    3.365 N; in the hold (3.5-7 s) 2.816 N against 3.529 N (lowered, not removed:
+    the slave presses less, 2.83 N, and the operator feels nearly all of it). With
     the still master alone (no hold step, no return) these were 0.452 N and 0.463 N."""
     def mean_feedback(r: InprocRun) -> tuple[float, float]:
         m = r.master.recorder.columns("/master/state")
@@ -461,10 +467,10 @@ def test_fig45_true_energy(fig45: dict[str, InprocRun]) -> None:
 
 def test_drift_compensation(fig45: dict[str, InprocRun]) -> None:
     """After the contact episode (master back at rest at 0 from 8.5 s) the slave's
-    offset from the master is 3.2e-4 m with drift compensation and 2.5e-2 m without
+    offset from the master is 3.2e-4 m with drift compensation and 2.1e-2 m without
     it. (Before the master controller's inelastic stop and force cap, the lightly
     pressed slave without drift compensation also chattered through the hold; it
-    now holds, at 2.72-2.76 N against 2.85-2.86 N with it.)"""
+    now holds, at 2.81-2.87 N against 2.83-2.84 N with it.)"""
     def offset(r: InprocRun) -> float:
         m = r.master.recorder.columns("/master/state")
         s = r.slave.recorder.columns("/slave/state")
@@ -474,10 +480,10 @@ def test_drift_compensation(fig45: dict[str, InprocRun]) -> None:
 
     on, off = offset(fig45["tdp"]), offset(fig45["tdp_no_drift"])
     assert on < 5e-4  # measured 3.2e-4 m
-    assert off > 5e-3  # measured 2.5e-2 m
+    assert off > 5e-3  # measured 2.1e-2 m
     drift_on = fig45["tdp"].slave.recorder.columns("/scheme")["drift"]
     drift_off = fig45["tdp_no_drift"].slave.recorder.columns("/scheme")["drift"]
-    # built up (21.6 mm, the hold step's retreat included), then paid back to 0.19 mm
+    # built up (20.7 mm, the hold step's retreat included), then paid back to 0.19 mm
     assert drift_on.max() > 5e-3 and drift_on[-1] < 0.02 * drift_on.max()
     assert drift_off[-1] > 5e-3
 

@@ -99,7 +99,9 @@ Two caps at the master only ever lower the scaling g (so every step stays as pas
 as the observer demands):
 
 - ``inelastic_stop`` [true]: the force may at most stop the master within the step,
-  ``F . v_end(g) >= 0`` with ``v_end`` the step's end velocity under (4.5). The power
+  ``F . v_end(g) >= 0`` with ``v_end`` the step's end velocity under (4.5) (with
+  credit, a still master may end it moving back at the damped return rate of
+  "Hold", ``F^ . v_end(g) >= -v_ret``). The power
   constraint alone bounds the *mean* velocity, so a large force sample against a
   master moving into it (an aliased impact sample of tens of N) may reverse it,
   an elastic bounce that costs no energy but kicks the master back; in the Sec. 4.6
@@ -111,23 +113,74 @@ as the observer demands):
 
 Hold
 ----
-A master standing still against a contact with an empty observer gets the largest
-feasible force: the one that keeps it still, equal to the operator's push.
-Rendering more would push the master back (output energy the observer does not
-hold), and the credit for that only comes from the slave once its reference
-retreats, a round trip later. So the hold fidelity (F_fb / F_e) is set by how deep
-the master went during the approach, while the slave controller held the reference
-back: in the Sec. 4.6 runs (20-200 ms variable delay, seeds 1, 2) 0.36 and 0.76 at
-K_e = 6000 N/m, 0.14 and 0.04 at 6e5 N/m, against the 0.5 that issue 11 asks for.
-Letting the slave retreat its reference (passive: it gives the master credit) while
-the master renders less lifts the fidelity to 0.8-1.0 at 6000 N/m, but at 6e5 N/m
-the master's resulting motion makes the contact chatter; not done.
+A master standing still against a contact with an empty observer (4.40) gets the
+largest feasible force: the one that keeps it still, equal to the operator's push
+``F_h``. Rendering more pushes the master back, ``k_f F_e^d . v_m < 0``: output
+energy that needs credit, ``E_in,s^d``, and the slave port only books input energy
+when its reference retreats against the contact force, ``-k_p F_e . x_m^d' > 0`` in
+(4.39). With a still master that never happens, so alone the controllers freeze the
+hold where the approach left it: the master deep in the wall (the slave controller
+held the reference back meanwhile), the operator's push small. In the Sec. 4.6 runs
+(20-200 ms variable delay) that gave hold fidelities (F_fb / F_e) of 0.36, 0.76 at
+K_e = 6000 N/m and 0.14, 0.04 at 6e5 N/m (seeds 1, 2). Two passive steps start the
+exchange of energy that lifts it:
+
+- **hold step (slave).** While the master renders less than ``1 - hold_band`` of
+  the contact force, ``d = (1 - hold_band) |F_e| - F_e^ . F_ed^d > 0`` (``F_ed^d``
+  the rendered force in the master's packet), and the slave controller does not
+  act, the reference retreats along the force::
+
+      e' = min(d / (k_p K_s hold_tau), hold_max_rate) F_e / |F_e|
+
+  (``K_s`` of ``[impedance]``: the slave's force then moves towards the rendered one
+  with time constant ``hold_tau``, bounded by a slow rate, far below the contact's
+  bandwidth at 6e5 N/m). Its port power is ``-k_p F_e . (x_m^d' - e') =
+  -k_p F_e . x_m^d' + k_p |F_e| |e'|``: it only adds ``k_p F_e . e' >= 0`` to (4.39),
+  so it never takes (4.41) below zero and needs no credit. The energy is booked as
+  the slave's input energy (credited one step late like any other, logged as
+  ``E_hold``), and through ``E_in,s`` it becomes the master's credit in (4.40). It is
+  energy the contact really does on the port (the slave spring relaxes against the
+  wall). The band stops it once the master renders most of the force, so it does
+  not ratchet the contact force down against the fluctuations of a rendered force
+  that follows the slave's a round trip late.
+- **damped return (master).** The inelastic stop lets the force end the step with
+  the master moving back at ``v_ret`` instead of at rest: ``F^ . v_end(g) >=
+  -v_ret``, with::
+
+      v_ret = min(W_m / (return_tau |F|), return_max_rate,
+                  F^ . (F_lp - F_free) / return_damping) - max(F^ . v_m, 0)   (>= 0)
+
+  ``W_m`` the observer (4.40), ``F_lp`` the low-pass of the received force (the
+  force cap's), ``F_free = F_h - D_m x_m' - K_m x_m`` the force that holds the
+  master still. So the master spends its credit over ``return_tau`` at most, and
+  returns like a damper of ``return_damping`` (5x D_m) driven by the force's excess
+  over the operator's push, taken from the low-passed force: a rendered force that
+  followed each sample would feed the contact's fluctuations back at unit gain
+  through (4.12) (the slave rebuilds the master's acceleration, M_s = M_m) and the
+  contact would chatter. A master moving into the force is still stopped
+  inelastically (no bounce off an impact sample). The cap only lowers ``g``; the
+  power constraint (4.40) still holds at every step, so the return never spends
+  more than the observer holds.
+
+The master moving back pulls the slave's reference back too, ``x_m^d' < 0``: the
+slave books ``-k_p F_e . x_m^d' > 0``, more than the master spent as long as
+``k_f F_ed <= k_p F_e``, and the return finances itself until the operator's push
+meets the rendered force. (4.39) holds throughout, as does each of (4.40), (4.41)
+at every step, and ``E_diss`` still counts only what the controllers took out.
+Measured (lockstep Sec. 4.6, hold 3.5-7 s, seeds 1, 2): fidelity 0.996, 0.871 at
+K_e = 6000 N/m (contact force 1.83, 2.09 N, spread < 0.003 N) and 0.995, 0.988 at
+6e5 N/m (2.86, 3.20 N, spread 0.004, 0.025 N; seeds 1-9 all hold, spread at most
+0.095 N); llewellyn renders 1.00 of 3.51 and 3.53 N. TDP still lowers the force
+feedback (Fig. 4.5), mostly by pressing less: the reference offset ``e`` that the
+slave controller and the hold step leave (12-50 mm) is paid back by the drift
+compensation after the release. Seed 2 at 6000 N/m stops at 0.87: the master
+renders within the band, the hold step has stopped and no credit arrives.
 
 Drift compensation
 ------------------
-The slave controller leaves the slave's reference offset by ``e`` from the delayed
-master position. On a step where it does not act, the slave port moves the reference
-back, ``e' = -lambda min(drift_gain |e|, drift_max_rate) e/|e|``, with the largest
+The slave controller and the hold step leave the slave's reference offset by ``e``
+from the delayed master position. On a step where neither acts, the slave port
+moves the reference back, ``e' = -lambda min(drift_gain |e|, drift_max_rate) e/|e|``, with the largest
 ``lambda`` in [0, 1] that keeps ``W_s >= 0``: it spends only the energy the observer
 has to spare, computed from the same port power (thesis Sec. 4.6: possible because
 the impedances are known). In free motion, where F_e = 0, it costs nothing and the
@@ -145,13 +198,16 @@ exceed the true one by what the fade removed.
 Config keys (``[scheme]``, defaults in brackets): ``force_threshold`` [1e-3 N],
 ``drift_compensation`` [true], ``drift_gain`` [2.0 1/s], ``drift_max_rate``
 [0.05 m/s], ``local_dissipation`` [false], ``inelastic_stop`` [true],
-``force_cap_tau`` [0.05 s].
+``force_cap_tau`` [0.05 s]; the hold (see "Hold"): ``hold_matching`` [true],
+``hold_tau`` [0.5 s], ``hold_band`` [0.2, in [0, 1)], ``hold_max_rate``
+[0.005 m/s], ``return_tau`` [0.1 s; 0 = no return], ``return_max_rate`` [0.02 m/s],
+``return_damping`` [100 Ns/m].
 
 Logged on ``/scheme`` by each port: ``E_in``, ``E_out`` (own, [J]), ``E_obs`` (the
 observer (4.40)/(4.41)), ``E_diss`` (dissipated by its controller), ``E_nc`` (the
 delayed estimate of (4.39): own net energy plus the peer's last reported one),
-``peer_E_in``; ``alpha`` (master) or ``beta``, ``E_drift`` and ``drift`` (|e| [m])
-(slave).
+``peer_E_in``; ``alpha`` (master) or ``beta``, ``E_drift``, ``E_hold`` (input
+energy the hold step earned) and ``drift`` (|e| [m]) (slave).
 """
 
 from __future__ import annotations
@@ -223,10 +279,11 @@ class TdpParams:
     hold_matching: bool = True
     hold_tau: float = 0.5
     hold_band: float = 0.2
-    hold_max_rate: float = 0.005
+    hold_max_rate: float = 0.002
     return_tau: float = 0.1
     return_max_rate: float = 0.02
     return_damping: float = 100.0
+    hold_filter_tau: float = 0.1
 
 
 class EnergyLedger:
@@ -487,6 +544,8 @@ class TdpSlavePort(_LedgerPort, SlavePort):
         self.offset = np.zeros(dof)
         self.E_drift = 0.0
         self.E_hold = 0.0
+        self._F_lp = np.zeros(dof)  # low-pass of the contact force (hold_filter_tau)
+        self._lp = 1.0 - math.exp(-dt / params.hold_filter_tau) if params.hold_filter_tau > 0.0 else 1.0
         self.beta = 0.0
         self._x_end: np.ndarray | None = None
         self._pending: tuple[np.ndarray, np.ndarray, float] | None = None
@@ -507,7 +566,8 @@ class TdpSlavePort(_LedgerPort, SlavePort):
         F = view.F_e
         self._credit(F, dt)
         Fn = math.sqrt(float(F @ F))
-        deficit = (1.0 - p.hold_band) * Fn - float(F @ F_edd) / Fn if Fn > _TINY else 0.0
+        self._F_lp = self._F_lp + self._lp * (F - self._F_lp)  # the hold step sees the settled force
+        deficit = ((1.0 - p.hold_band) * float(F @ self._F_lp) - float(F @ F_edd)) / Fn if Fn > _TINY else 0.0
         a = view.v - kp * v_in  # x~' under the unmodified reference
         Fa, Fv, F2 = float(F @ a), float(F @ v_ch), float(F @ F)
 
@@ -531,7 +591,7 @@ class TdpSlavePort(_LedgerPort, SlavePort):
             edot = (rate / Fn) * F
             pw = power(edot)
             self.E_hold += max(pw - p0, 0.0) * dt
-        elif p.drift_compensation and self.offset.any():
+        elif p.drift_compensation and self.offset.any() and not (p.hold_matching and Fn > p.force_threshold):
             e_norm = float(np.linalg.norm(self.offset))
             rate = min(p.drift_gain * e_norm, p.drift_max_rate, e_norm / dt)
             full = (-rate / e_norm) * self.offset
@@ -568,7 +628,7 @@ class TdpSlavePort(_LedgerPort, SlavePort):
 
 _KEYS = ("force_threshold", "drift_compensation", "drift_gain", "drift_max_rate", "local_dissipation",
          "inelastic_stop", "force_cap_tau", "hold_matching", "hold_tau", "hold_max_rate", "return_tau",
-         "return_max_rate", "return_damping", "hold_band")
+         "return_max_rate", "return_damping", "hold_band", "hold_filter_tau")
 
 
 class TdpScheme(Scheme):
@@ -597,7 +657,7 @@ class TdpScheme(Scheme):
         if extra:
             raise ConfigError(f"scheme.{extra[0]}", f"unknown key for scheme 'tdp'; known: {', '.join(_KEYS)}")
         kw: dict[str, Any] = {}
-        for key in ("force_threshold", "force_cap_tau", "return_tau", "return_max_rate"):
+        for key in ("force_threshold", "force_cap_tau", "return_tau", "return_max_rate", "hold_filter_tau"):
             if key in table:
                 kw[key] = number(table[key], f"scheme.{key}", lo=0.0)
         if "hold_band" in table:
