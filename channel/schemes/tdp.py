@@ -126,9 +126,10 @@ K_e = 6000 N/m and 0.14, 0.04 at 6e5 N/m (seeds 1, 2). Two passive steps start t
 exchange of energy that lifts it:
 
 - **hold step (slave).** While the master renders less than ``1 - hold_band`` of
-  the contact force, ``d = (1 - hold_band) |F_e| - F_e^ . F_ed^d > 0`` (``F_ed^d``
-  the rendered force in the master's packet), and the slave controller does not
-  act, the reference retreats along the force::
+  the contact force, ``d = F_e^ . ((1 - hold_band) F_lp - F_ed^d) > 0`` (``F_ed^d``
+  the rendered force in the master's packet, ``F_lp`` a low-pass of ``F_e`` with
+  time constant ``hold_filter_tau``), and the slave controller does not act, the
+  reference retreats along the force::
 
       e' = min(d / (k_p K_s hold_tau), hold_max_rate) F_e / |F_e|
 
@@ -142,7 +143,12 @@ exchange of energy that lifts it:
   energy the contact really does on the port (the slave spring relaxes against the
   wall). The band stops it once the master renders most of the force, so it does
   not ratchet the contact force down against the fluctuations of a rendered force
-  that follows the slave's a round trip late.
+  that follows the slave's a round trip late; the low-pass and the slow rate keep
+  it from acting in phase with the ringing of a stiff, lightly damped contact
+  (which it would pump: the 6000 N/m wall rings at 28 Hz with damping ratio 0.09).
+  While it is on, the drift compensation waits for free motion (in contact it
+  would push the reference back in, against the hold step, with whatever energy
+  the observer had to spare in that step, and ring the wall).
 - **damped return (master).** The inelastic stop lets the force end the step with
   the master moving back at ``v_ret`` instead of at rest: ``F^ . v_end(g) >=
   -v_ret``, with::
@@ -167,14 +173,15 @@ slave books ``-k_p F_e . x_m^d' > 0``, more than the master spent as long as
 ``k_f F_ed <= k_p F_e``, and the return finances itself until the operator's push
 meets the rendered force. (4.39) holds throughout, as does each of (4.40), (4.41)
 at every step, and ``E_diss`` still counts only what the controllers took out.
-Measured (lockstep Sec. 4.6, hold 3.5-7 s, seeds 1, 2): fidelity 0.996, 0.871 at
-K_e = 6000 N/m (contact force 1.83, 2.09 N, spread < 0.003 N) and 0.995, 0.988 at
-6e5 N/m (2.86, 3.20 N, spread 0.004, 0.025 N; seeds 1-9 all hold, spread at most
-0.095 N); llewellyn renders 1.00 of 3.51 and 3.53 N. TDP still lowers the force
-feedback (Fig. 4.5), mostly by pressing less: the reference offset ``e`` that the
-slave controller and the hold step leave (12-50 mm) is paid back by the drift
-compensation after the release. Seed 2 at 6000 N/m stops at 0.87: the master
-renders within the band, the hold step has stopped and no credit arrives.
+Measured (lockstep Sec. 4.6, hold 3.5-7 s, seeds 1, 2): fidelity 0.997, 0.998 at
+K_e = 6000 N/m (contact force 1.77, 2.00 N, spread 0.006, 0.007 N) and 0.996,
+0.991 at 6e5 N/m (2.83, 3.17 N, spread 0.013, 0.041 N; seeds 1-9 all hold, spread
+at most 0.093 N); llewellyn renders 1.00 of 3.51 and 3.53 N. In the default
+matrix (seed 1, 48 tdp cells: 4 delays x 4 losses x 3 walls) every tdp cell is
+stable, with hold fidelity 0.91-1.00 (0.01-1.00 before). TDP still lowers the
+force feedback (Fig. 4.5), mostly by pressing less: the reference offset ``e``
+that the slave controller and the hold step leave (11-50 mm) is paid back by the
+drift compensation after the release.
 
 Drift compensation
 ------------------
@@ -200,8 +207,8 @@ Config keys (``[scheme]``, defaults in brackets): ``force_threshold`` [1e-3 N],
 [0.05 m/s], ``local_dissipation`` [false], ``inelastic_stop`` [true],
 ``force_cap_tau`` [0.05 s]; the hold (see "Hold"): ``hold_matching`` [true],
 ``hold_tau`` [0.5 s], ``hold_band`` [0.2, in [0, 1)], ``hold_max_rate``
-[0.005 m/s], ``return_tau`` [0.1 s; 0 = no return], ``return_max_rate`` [0.02 m/s],
-``return_damping`` [100 Ns/m].
+[0.002 m/s], ``hold_filter_tau`` [0.1 s], ``return_tau`` [0.1 s; 0 = no return],
+``return_max_rate`` [0.02 m/s], ``return_damping`` [100 Ns/m].
 
 Logged on ``/scheme`` by each port: ``E_in``, ``E_out`` (own, [J]), ``E_obs`` (the
 observer (4.40)/(4.41)), ``E_diss`` (dissipated by its controller), ``E_nc`` (the
@@ -260,6 +267,17 @@ class TdpParams:
             the master within the step (no elastic bounce off the force samples).
         force_cap_tau: time constant [s] of the low-pass that caps the fed-back force
             (spikes are clipped to it; 0 = no cap).
+        Ks: slave stiffness K_s [N/m] (the hold step's force-to-position gain).
+        hold_matching: the slave's hold step (module docstring, "Hold").
+        hold_tau: its time constant [s].
+        hold_band: the fraction of the contact force the master may render less
+            before the hold step acts, in [0, 1).
+        hold_max_rate: bound on its reference velocity [m/s].
+        hold_filter_tau: time constant [s] of the low-pass of F_e it reads (0 = none).
+        return_tau: the master spends its observer over at least this [s] on a
+            return (0 = no return: the plain inelastic stop).
+        return_max_rate: bound on the return velocity [m/s].
+        return_damping: the return's damper [Ns/m] on the force excess.
     """
 
     Mm: float
