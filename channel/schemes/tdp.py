@@ -687,7 +687,8 @@ class TdpScheme(Scheme):
             if key in table:
                 kw[key] = boolean(table[key], f"scheme.{key}")
         imp = scenario.impedance
-        return cls(TdpParams(Mm=imp.Mm, Dm=imp.Dm, Km=imp.Km, Ds=imp.Ds, kp=imp.kp, kf=imp.kf, Ks=imp.Ks, **kw))
+        return cls(TdpParams(Mm=imp.Mm, Dm=imp.Dm, Km=imp.Km, Ds=imp.Ds, kp=imp.kp, kf=imp.kf, Ks=imp.Ks,
+                             **kw))
 
     def describe(self) -> dict[str, Any]:
         return {"name": self.name, **{k: v for k, v in asdict(self.params).items() if k in _KEYS}}
