@@ -205,24 +205,28 @@ def test_the_controllers_act_in_the_property_run() -> None:
     assert -1e-12 <= rng_worst["s"] <= 1e-12
 
 
-def test_force_threshold_guard_bounds_the_deficit() -> None:
-    """Below ``force_threshold`` the slave controller does not divide by |F_e|: it
-    leaves the step alone, and the observer's deficit is at most k_p F |x_m^d'| dt."""
+def test_slave_controller_pays_for_forces_below_the_threshold() -> None:
+    """A force below ``force_threshold`` (a contact's first sub-mN sample) is made
+    passive like any other: the reference is slowed along it and the observer ends at
+    zero, not at -k_p F |x_m^d'| dt (what the old guard left: -2.2e-7 J once in the
+    Ke = 6000 hold). The threshold only drops small forces at the master."""
     params = TdpParams(**{**SEC46.__dict__, "force_threshold": 0.01})
-    port = TdpSlavePort(params, 1, 0.004)
     msg = Message(MASTER_STATE, 0, 0, 0.0, 0, {"x_m": np.array([0.0]), "v_m": np.array([0.5]),
                                                 "F_h": np.array([0.0]), "F_ed": np.array([0.0]),
                                                 "E_in": 0.0, "E_out": 0.0})
-    F = np.array([0.005])  # below the threshold, pushing the way the reference moves
-    ref = port.reference(msg, True, SlaveView(np.zeros(1), np.zeros(1), F), 0.004)
-    assert port.beta == 0.0 and port.ledger.E_diss == 0.0
+    for f in (0.005, 1e-9, 0.5):  # below the threshold, far below it, above it
+        port = TdpSlavePort(params, 1, 0.004)
+        ref = port.reference(msg, True, SlaveView(np.zeros(1), np.zeros(1), np.array([f])), 0.004)
+        # the unmodified step would book -f * 0.4 * 0.004 (mean reference velocity
+        # 0.5 - 0.004/2 * 20 * 0.5 / 0.2 = 0.4 m/s by (4.12)); stopped along F_e instead
+        assert port.beta == pytest.approx(1.0), f
+        assert port.ledger.observer == pytest.approx(0.0, abs=1e-15), f
+        assert abs(ref.v_md[0]) < 0.5 and np.isfinite(ref.v_md).all()
+    # no force at all: nothing to pay for, the reference is left alone
+    port = TdpSlavePort(params, 1, 0.004)
+    ref = port.reference(msg, True, SlaveView(np.zeros(1), np.zeros(1), np.zeros(1)), 0.004)
+    assert port.beta == 0.0 and port.ledger.observer == 0.0
     np.testing.assert_array_equal(ref.v_md, [0.5])
-    # mean reference velocity 0.5 - 0.004/2 * 20 * 0.5 / 0.2 = 0.4 m/s (4.12)
-    assert port.ledger.observer == pytest.approx(-0.005 * 0.4 * 0.004, rel=1e-12)
-    # with a force above the threshold the same step is made passive instead
-    port2 = TdpSlavePort(params, 1, 0.004)
-    port2.reference(msg, True, SlaveView(np.zeros(1), np.zeros(1), np.array([0.5])), 0.004)
-    assert port2.beta == pytest.approx(1.0) and port2.ledger.observer == pytest.approx(0.0, abs=1e-15)
 
 
 def test_master_caps_only_lower_the_force() -> None:
@@ -411,11 +415,10 @@ def test_tdp_renders_the_held_contact(seed: int, wall: tuple[str, str]) -> None:
     assert fidelity >= 0.5
     assert ss["E_hold"][-1] > 0.0  # the slave's hold step earned the master's credit
     assert r.master.recorder.columns("/scheme")["E_obs"].min() >= -1e-12
-    # the slave's observer: >= 0 but for the documented force_threshold guard, which
-    # may leave k_p F_thr |x_m^d'| dt_s per step (1.2e-6 J at 0.3 m/s); measured
-    # -2.2e-7 J once (Ke = 6000, seed 1: a 0.7 mN contact onset at 1.976 s), else > -1e-17
-    assert ss["E_obs"].min() >= -1.0 * 1e-3 * 0.3 * 0.004
-    assert ss["E_obs"][ss["t"] >= 2.5].min() >= -1e-12
+    # the slave's observer too: its controller also pays for a contact's first sub-mN
+    # sample (it read -2.2e-7 J at a 0.7 mN onset, Ke = 6000, seed 1, while the
+    # controller ignored forces below force_threshold)
+    assert ss["E_obs"].min() >= -1e-12
     for node in (r.master, r.slave):
         assert np.all(np.diff(node.recorder.columns("/scheme")["E_diss"]) >= 0.0)
 

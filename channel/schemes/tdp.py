@@ -87,11 +87,11 @@ feedback; a reference standing still along F_e), which never asks the actuators 
 more than the unmodified command and always suffices: with monotone energies the
 observer is non-negative before the step, and zero output makes the step's power
 non-negative. So no damping or force bound is needed and no controller gain is
-unbounded. The one division, by |F_e|^2 at the slave, is guarded by
-``force_threshold``: below it the slave controller does not act (the step's output
-is then at most ``k_p force_threshold |x_m^d'| dt_s``), and at the master a force
-below it is simply dropped. An observer that is negative (only through that guard,
-or by rounding) is not paid back, but no step may make it worse.
+unbounded. The slave controller acts on any non-zero force (it scales the reference
+along the unit force direction, so the division by |F_e|^2 cancels): a contact's
+first sub-mN sample is paid for too. At the master a force below ``force_threshold``
+is simply dropped. An observer that is negative (only by rounding) is not paid back,
+but no step may make it worse.
 
 Caps on the fed-back force
 --------------------------
@@ -597,8 +597,10 @@ class TdpSlavePort(_LedgerPort, SlavePort):
         c = -max(led.observer, 0.0) / dt  # the step's power may not fall below this [W]
         edot = np.zeros_like(x_md)
         beta = 0.0
-        if p0 < c and Fv > 0.0 and math.sqrt(F2) > max(p.force_threshold, _TINY):
-            # slow the reference along F_e; stopping it along F_e (b = Fv / F2) always suffices
+        if p0 < c and Fv > 0.0 and F2 > _TINY * _TINY:
+            # slow the reference along F_e; stopping it along F_e (b = Fv / F2) always suffices.
+            # Any force, however small (a contact's first sub-mN sample too): beta is
+            # (c - p0) / (k_p Fv) when D_l = 0, no division by |F_e|^2 is left.
             b = _smallest_positive_root(Dl * kp * kp * F2, kp * (2.0 * Dl * Fa + F2), c - p0)
             beta = min(1.0, b * F2 / Fv)
             edot = (beta * Fv / F2) * F
