@@ -174,6 +174,38 @@ class Kinematics:
         return self._frame(frame)[4]
 
 
+_new = object.__new__
+_set_robot, _set_stamp, _set_frames, _set_q, _set_v, _set_M, _set_h, _set_g, _set_ee = (
+    getattr(Kinematics, _n).__set__ for _n in ("_robot", "_stamp", "_frames", "q", "v", "M", "h", "g", "ee_frame")
+)
+
+
+def _snapshot(
+    robot: RobotModel,
+    stamp: int,
+    q: np.ndarray,
+    v: np.ndarray,
+    M: np.ndarray,
+    h: np.ndarray,
+    g: np.ndarray,
+    frames: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]],
+) -> Kinematics:
+    """``Kinematics(robot, stamp, q, v, M, h, g, frames)`` of :meth:`RobotModel.compute`,
+    through the slot descriptors (no Python-level ``__init__`` and helper calls)."""
+    k = _new(Kinematics)
+    q.flags.writeable = v.flags.writeable = M.flags.writeable = h.flags.writeable = g.flags.writeable = False
+    _set_robot(k, robot)
+    _set_stamp(k, stamp)
+    _set_frames(k, frames)
+    _set_q(k, q)
+    _set_v(k, v)
+    _set_M(k, M)
+    _set_h(k, h)
+    _set_g(k, g)
+    _set_ee(k, robot.ee_frame)
+    return k
+
+
 class RobotModel:
     """Rigid-body model (pinocchio) of an arm; the controller's *estimated* model.
 
@@ -374,7 +406,7 @@ class RobotModel:
         M = np.array(data.M, order="C")  # data.M is a view into pinocchio's memory: copy
         np.copyto(M, M.T, where=self._lower)  # symmetric from the upper triangle
         frames = {f: self._read_frame(data, fid, v) for f, fid in self._frame_items}
-        return Kinematics(self, self._stamp, q, v, M, np.array(data.nle), np.array(data.g), frames)
+        return _snapshot(self, self._stamp, q, v, M, np.array(data.nle), np.array(data.g), frames)
 
     def _read_frame(
         self, data: pin.Data, fid: int, v: np.ndarray

@@ -49,6 +49,9 @@ import numpy as np
 from teleop.common.control.hqp import _svd
 from teleop.common.errors import ConfigError
 
+_F64 = np.dtype(np.float64)
+_matmul, _multiply = np.matmul, np.multiply
+
 __all__ = ["NominalVelocity", "SuperTwisting", "null_space_sum", "smooth_sign", "unit_vector"]
 
 
@@ -172,15 +175,28 @@ def null_space_sum(jacobians: Sequence[np.ndarray], vectors: Sequence[np.ndarray
         JPp = _pinv(JP, rcond)
         out = JPp @ w if out is None else out + JPp @ (w - J @ out)
         if k < last:
-            P = (np.eye(n) if P is None else P) - JPp @ JP
+            P = (_eye(n) if P is None else P) - JPp @ JP
     return np.zeros(n) if out is None else out
+
+
+_EYE: dict[int, np.ndarray] = {}
+
+
+def _eye(n: int) -> np.ndarray:
+    """Read-only ``np.eye(n)``, cached (only ever read: ``I - X`` makes a new array)."""
+    a = _EYE.get(n)
+    if a is None:
+        a = _EYE[n] = np.eye(n)
+        a.flags.writeable = False
+    return a
 
 
 def _pinv(a: np.ndarray, rcond: float) -> np.ndarray:
     """``numpy.linalg.pinv(a, rcond=rcond)`` of a real 2-D array, step for step, with
     the SVD called without numpy's per-call wrapper (:func:`~teleop.common.control.hqp._svd`)."""
-    a = np.asarray(a)
-    if a.ndim != 2 or a.dtype != np.float64 or not a.size:
+    if type(a) is not np.ndarray:
+        a = np.asarray(a)
+    if a.ndim != 2 or a.dtype != _F64 or not a.size:
         return np.linalg.pinv(a, rcond=rcond)
     u, s, vt = _svd(a, full_matrices=False)
     # as numpy.linalg.pinv: discard small singular values, then Vᵀᵀ diag(1/s) Uᵀ
@@ -191,4 +207,5 @@ def _pinv(a: np.ndarray, rcond: float) -> np.ndarray:
         large = s > rcond * s[0]
         s = np.divide(1, s, where=large, out=s)
         s[~large] = 0
-    return np.matmul(np.transpose(vt), np.multiply(s[..., np.newaxis], np.transpose(u)))
+    # ``x.T`` is the view ``np.transpose(x)`` returns for a 2-D array, without its wrapper
+    return _matmul(vt.T, _multiply(s[:, None], u.T))

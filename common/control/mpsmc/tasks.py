@@ -100,6 +100,20 @@ class TaskTerms:
         return self.A @ v0 - self.b
 
 
+_new = object.__new__
+
+
+def _terms(
+    J: np.ndarray, drift: np.ndarray, e: np.ndarray, e_dot: np.ndarray, A: np.ndarray, b: np.ndarray, s0: np.ndarray
+) -> TaskTerms:
+    """``TaskTerms(J, drift, e, e_dot, A, b, s0)`` without the frozen dataclass's
+    ``__init__`` (one ``object.__setattr__`` per field, about a microsecond a tick):
+    the same fields, the instance as frozen as one built by its constructor."""
+    tt = _new(TaskTerms)
+    tt.__dict__.update(J=J, drift=drift, e=e, e_dot=e_dot, A=A, b=b, sigma0_rate=s0)
+    return tt
+
+
 class Task(ABC):
     """Base class: a desired task impedance plus its reference.
 
@@ -177,7 +191,7 @@ class Task(ABC):
         imp = self.impedance
         A = imp.M @ J
         b = imp.M @ (self._acceleration(ref) - drift) - imp.D @ e_dot - imp.K @ e + self._force
-        return TaskTerms(J, drift, e, e_dot, A, b, imp.M @ e_dot + imp.D @ e)
+        return _terms(J, drift, e, e_dot, A, b, imp.M @ e_dot + imp.D @ e)
 
     def objective(self, terms: TaskTerms) -> LeastSquares:
         """The QP term ``Q_i ||A_i v_0 - b_i||²`` of (3.65a)/(3.66a) for these terms."""
