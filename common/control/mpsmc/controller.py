@@ -340,7 +340,7 @@ class MPSMC:
                 self._res_int[k] += cfg.dt * r
             self._nominal.advance(v0)
             if cfg.sliding:
-                self._sta.advance(s)
+                self._sta._advance_controlled(s)  # u(s) of control(s) above
             if self._predictor is not None:
                 self._predictor.push(v0, v_out)
         self._t += cfg.dt

@@ -96,10 +96,12 @@ class SuperTwisting:
         self.eps = float(eps)
         self.law = law
         self.integral = np.zeros(n)  #: ∫ u(Σ_q) dτ, shape (n,) [s]
+        self._last: tuple[np.ndarray, np.ndarray] | None = None  # (s, u(s)) of the last control()
 
     def reset(self) -> None:
         """Zero the integral state (new t_0)."""
         self.integral[:] = 0.0
+        self._last = None
 
     def _u(self, s: np.ndarray) -> np.ndarray:
         return unit_vector(s, self.eps) if self.law == "unit_vector" else smooth_sign(s, self.eps)
@@ -115,14 +117,24 @@ class SuperTwisting:
         """
         if self.law == "unit_vector":
             nrm = _norm(s)
-            prop = math.sqrt(nrm) * (s / (nrm + self.eps))
+            u = s / (nrm + self.eps)  # unit_vector(s, eps), the same operations
+            prop = math.sqrt(nrm) * u
         else:
-            prop = np.sqrt(np.abs(s)) * smooth_sign(s, self.eps)
+            u = smooth_sign(s, self.eps)
+            prop = np.sqrt(np.abs(s)) * u
+        self._last = (s, u)
         return -self.k1 * prop - self.k2 * self.integral
 
     def advance(self, s: np.ndarray) -> None:
         """Integrate u(Σ_q) over the period just commanded (rectangle, held input)."""
         self.integral += self.dt * self._u(s)
+
+    def _advance_controlled(self, s: np.ndarray) -> None:
+        """:meth:`advance` for the ``s`` just given to :meth:`control` (the same array
+        object, not changed since): reuses the u(s) that :meth:`control` computed."""
+        last = self._last
+        self._last = None
+        self.integral += self.dt * (last[1] if last is not None and last[0] is s else self._u(s))
 
     def __repr__(self) -> str:
         return f"SuperTwisting(law={self.law!r}, k1={self.k1.tolist()}, k2={self.k2.tolist()}, eps={self.eps}, dt={self.dt})"

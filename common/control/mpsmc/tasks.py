@@ -32,6 +32,7 @@ import numpy as np
 import pinocchio as pin
 from teleop.common.control.hqp import LeastSquares
 from teleop.common.control.mpsmc.impedance import Impedance
+from teleop.common.control.robot_model import Kinematics
 from teleop.common.errors import ConfigError
 
 __all__ = ["JointTask", "OrientationTask", "PositionTask", "Task", "TaskTerms"]
@@ -258,6 +259,9 @@ class PositionTask(_VectorReferenceTask):
         if self._sel_of is not self.axes:  # axes are public: follow a reassignment
             self._sel, self._sel_of = _selector(self.axes), self.axes
         ax, frame = self._sel, self.frame
+        if type(kin) is Kinematics:  # one lookup for the four frame terms
+            _, p, J, a, pd = kin._frame(frame)
+            return p[ax] - ref[0], pd[ax] - ref[1], J[ax], a[ax]
         p = kin.pose(frame)[1][ax]
         J = kin.jacobian(frame)[ax]
         pd = kin.velocity(frame)[ax]
@@ -330,6 +334,9 @@ class OrientationTask(Task):
     def _kinematics(self, kin, ref):
         ax, rows = self._selectors()
         frame = self.frame
+        if type(kin) is Kinematics:  # one lookup for the four frame terms
+            R, _, J, a, w = kin._frame(frame)
+            return pin.log3(R @ ref[0].T)[ax], w[rows] - ref[1][ax], J[rows], a[rows]
         R = kin.pose(frame)[0]
         e = pin.log3(R @ ref[0].T)[ax]
         J = kin.jacobian(frame)[rows]
