@@ -11,6 +11,7 @@ torque commands. MuJoCo warnings (bad qacc, non-finite state, ...) raise
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from collections.abc import Sequence
 from typing import Protocol
@@ -19,6 +20,8 @@ import mujoco
 import numpy as np
 from teleop.common.control.mpsmc.friction import StribeckFriction
 from teleop.common.errors import ConfigError, TeleopError
+
+_add_reduce = np.add.reduce
 
 __all__ = ["Environment", "MujocoPlant", "PlantError"]
 
@@ -162,7 +165,8 @@ class MujocoPlant:
             PlantError: a MuJoCo warning fired or the state became non-finite.
         """
         tau = np.asarray(tau, dtype=float).reshape(self.nv)
-        if not np.all(np.isfinite(tau)):
+        # a finite sum implies finite entries; the entry-wise test only otherwise
+        if not (math.isfinite(_add_reduce(tau)) or np.all(np.isfinite(tau))):
             raise PlantError(f"non-finite torque command {tau}", self.time)
         if self.delay_steps:
             if not self._fifo:
@@ -200,7 +204,9 @@ class MujocoPlant:
             self._warn0 = counts
             # MuJoCo resets the data on a bad qacc: report the time the tick started
             raise PlantError("MuJoCo warning(s) " + ", ".join(fired), self._t_start, fired)
-        if not (np.isfinite(self.data.qpos).all() and np.isfinite(self.data.qvel).all()):
+        d = self.data
+        if not (math.isfinite(_add_reduce(d.qpos) + _add_reduce(d.qvel))
+                or (np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all())):
             raise PlantError("non-finite state", self.time)
 
     def __repr__(self) -> str:
