@@ -5,6 +5,10 @@ targets (controller p99 < 2 ms; a vision step < 50 ms for 20 Hz). The ``geometri
 vision mode projects known models inside the controller step; a second run in the
 ``render`` mode times the vision step of each 20 Hz frame (MuJoCo offscreen render,
 then HSV segmentation + solvePnP of the goal and the occluder) and the ticks again.
+Last, the render mode in real time: ticks paced at 250 Hz on the wall clock, the vision
+on its worker thread (``camera.worker``, the default on the real-time clock) against the
+same paced run with the vision on the control thread: the controller tick p50/p99, the
+ticks over the 4 ms period, frames done / skipped and the age of the measurement used.
 
     .venv/bin/python benchmarks/bench_vision.py [--duration 8]     # EGL is chosen when headless
 """
@@ -80,10 +84,48 @@ def bench_render(duration: float) -> None:
     print(f"station tick in render mode: {_pct(tick)} (a frame tick every 12.5 ticks)")
 
 
+def bench_realtime(duration: float, worker: bool) -> None:
+    sc = load_scenario(SCEN, ["scenario.clock=realtime", 'slave.options.camera.mode="render"',
+                              f"slave.options.camera.worker={'true' if worker else 'false'}"])
+    s = DualArmSlave(sc)
+    wp = np.array(sc.master.operator.waypoints)
+    tick, age = [], []
+    n = int(round(duration / s.dt))
+    start = time.perf_counter() + 0.2
+    late = 0
+    for k in range(n):
+        deadline = start + k * s.dt
+        now = time.perf_counter()
+        if now < deadline:
+            time.sleep(deadline - now)
+        elif now > deadline + s.dt:
+            late += 1
+        t = k * s.dt
+        xm = np.array([np.interp(t, wp[:, 0], wp[:, i]) for i in (1, 2, 3)])
+        t0 = time.perf_counter()
+        s.step(t, s.dt, SlaveReference(xm, np.zeros(3), np.zeros(3), np.zeros(3)), 0.0)
+        tick.append(time.perf_counter() - t0)
+        age.append(s.extra_records()[0][1]["vision_age_s"])
+    tk = np.array(tick[250:])  # after the first second (GL context, first frames)
+    over = int((tk > s.dt).sum())
+    where = "worker thread" if worker else "control thread"
+    extra = (f", frames done {s.worker.done}, skipped (worker busy) {s.worker.skipped}" if s.worker is not None
+             else f", frames {s.frame + 1}")
+    print(f"real time, render mode, vision on the {where}: controller tick {_pct(tk)}, {over} of {tk.size} ticks "
+          f"over the {s.dt * 1e3:.0f} ms period, {late} started a period late{extra}; "
+          f"vision_age_s p50 {np.percentile(age, 50) * 1e3:.0f} ms, max {max(age) * 1e3:.0f} ms")
+    s.close()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--duration", type=float, default=8.0)
+    ap.add_argument("--realtime-only", action="store_true", help="only the real-time render-mode runs")
     a = ap.parse_args()
+    if a.realtime_only:
+        bench_realtime(a.duration, worker=True)
+        bench_realtime(a.duration, worker=False)
+        return
     sc = load_scenario(SCEN, ["scenario.clock=lockstep"])
     s = DualArmSlave(sc)
     wp = np.array(sc.master.operator.waypoints)
@@ -115,6 +157,8 @@ def main() -> None:
     print(f"station tick (controller + plant + mj_ray judge + logs): p50 {np.percentile(tk, 50):.2f} ms, "
           f"p99 {np.percentile(tk, 99):.2f} ms (period {s.dt * 1e3:.0f} ms)")
     bench_render(a.duration)
+    bench_realtime(a.duration, worker=True)
+    bench_realtime(a.duration, worker=False)
 
 
 if __name__ == "__main__":

@@ -32,7 +32,18 @@ optical axis: 90 = sideways, Fig. 5.11; 180 = upside down, Fig. 5.12), ``camera_
 occlusion rows; false shows what they do), ``t_b`` [s], ``feature_noise`` ρ_p [px],
 ``rate_noise`` ρ_v [px/s] (5.19), ``occluder_quadrant`` ("auto" | "tl" | "tr" | "bl" |
 "br": where S_O pushes the occluder's centroid), ``goal_radius`` [m] (reached when the
-tool is this close to the goal's top), ``solver``.
+tool is this close to the goal's top), ``solver``, ``operator`` ("script" | "image", below).
+
+The simulated operator, ``operator``: ``"script"`` (default) maps the master's scripted
+displacement as it is (open loop: the script is written for one run, a camera moved
+otherwise than planned takes the tool elsewhere). ``"image"``: the simulated person
+steers from what the camera shows, closed loop, as a person at the screen would: the
+master's script gives only how hard they push (the speed ``k_v |x_m^d|``, and when),
+the direction is from the tool point towards the goal's top in the image, in depth
+towards the goal's (its estimated depth: the person judges it from the goal's known
+size), slowing within ``approach_slowdown`` [m] of it. The person does not know the
+occluder's constraint: they go straight at the goal, behind the occluder if it lies
+across, which is what the thesis's operator tries (Figs. 5.6b, 5.10).
 
 Logged: ``/vision`` each tick (state, features, the mj_ray judge of occlusion,
 camera-frame master and tool velocities), read by the summary's ``vision`` block.
@@ -115,7 +126,8 @@ def _pad8(poly: np.ndarray) -> np.ndarray:
 
 
 _KNOWN = {"camera_roll", "camera_base", "tool_base", "q0", "velocity_scale", "goal", "occluder", "camera", "occlusion", "t_b",
-          "feature_noise", "rate_noise", "occluder_quadrant", "goal_radius", "solver"}
+          "feature_noise", "rate_noise", "occluder_quadrant", "goal_radius", "solver", "operator",
+          "approach_slowdown"}
 
 
 class DualArmSlave(SlaveStation):
@@ -175,13 +187,17 @@ class DualArmSlave(SlaveStation):
             self.path = arr
         cam_t = _table(o, "camera", key)
         for k in cam_t:
-            if k not in ("width", "height", "focal", "noise", "mode"):
-                raise ConfigError(f"{key}.camera.{k}", "unknown camera key; known: focal, height, mode, noise, width")
+            if k not in ("width", "height", "focal", "noise", "mode", "worker"):
+                raise ConfigError(f"{key}.camera.{k}", "unknown camera key; known: focal, height, mode, noise, width, "
+                                                       "worker")
         w = int(number(cam_t.get("width", 640), f"{key}.camera.width", lo=16))
         h = int(number(cam_t.get("height", 480), f"{key}.camera.height", lo=16))
         f = number(cam_t.get("focal", 500.0), f"{key}.camera.focal", lo=1.0)
         self.noise = number(cam_t.get("noise", 0.0), f"{key}.camera.noise", lo=0.0)
         self.mode = choice(cam_t.get("mode", "geometric"), f"{key}.camera.mode", ("geometric", "render"))
+        use_worker = cam_t.get("worker", scenario.scenario.clock == "realtime")
+        if not isinstance(use_worker, bool):
+            raise ConfigError(f"{key}.camera.worker", f"must be true or false, got {use_worker!r}")
         if self.mode == "render":
             from teleop.common.stations.arm_view import prepare_offscreen_gl
 
@@ -198,6 +214,8 @@ class DualArmSlave(SlaveStation):
                                ("auto", "tl", "tr", "bl", "br"))
         self.goal_radius = number(o.get("goal_radius", 0.04), f"{key}.goal_radius", lo=0.0, lo_open=True)
         solver = o.get("solver", "piqp")
+        self.operator = choice(o.get("operator", "script"), f"{key}.operator", ("script", "image"))
+        self.slowdown = number(o.get("approach_slowdown", 0.05), f"{key}.approach_slowdown", lo=0.0, lo_open=True)
         roll = number(o.get("camera_roll", 0.0), f"{key}.camera_roll", lo=-180.0, hi=180.0)
         self.scene = DualArmScene(cb, tb, self.goal, self.occluder, q0, dt, st.substep,
                                   fovy_deg=float(np.degrees(2 * np.arctan(h / (2 * f)))),
@@ -221,7 +239,10 @@ class DualArmSlave(SlaveStation):
         self._last = None
         #: render mode: the camera's frame count and the time of the last frame
         self.frame, self.frame_t = -1, 0.0
+        #: the next 20 Hz frame instant's index
+        self._slot = 0
         self.trackers = None
+        self.worker = None
         if self.mode == "render":
             from teleop.common.vision.pnp import GOAL_HUE, OCCLUDER_HUE, BoxTracker
 
@@ -229,6 +250,13 @@ class DualArmSlave(SlaveStation):
             self.trackers = (BoxTracker(self.cam, np.array(self.goal.size), GOAL_HUE, np.array(self.goal.center)),
                              BoxTracker(self.cam, np.array(self.occluder.size), OCCLUDER_HUE,
                                         np.array(self.occluder.center)))
+            #: the measurement in use: the boxes' corners and whether the frame saw each
+            self._boxes = (self.trackers[0].vertices(), self.trackers[1].vertices())
+            self._seen = (False, False)
+            if use_worker:
+                from teleop.slave.dual_arm_vision import VisionWorker
+
+                self.worker = VisionWorker(self.scene.plant.model, (h, w), self.trackers)
         self._measure()
 
     def __repr__(self) -> str:
@@ -255,6 +283,29 @@ class DualArmSlave(SlaveStation):
         p_o = self._last.p_o if self._last is not None else np.array([w / 2, h / 2])
         return min(free, key=lambda c: float(np.linalg.norm(c - p_o)))
 
+    def _image_operator(self, speed: float, k: Mapping[str, np.ndarray], goal_v: np.ndarray) -> np.ndarray:
+        """The tool velocity [m/s, camera frame] a person steering by the image asks for
+        (``operator = "image"``, module docstring): at ``speed``, from the tool point seen
+        in the last image towards the goal's top seen there, each back-projected at its
+        depth (the tool's from the arm, the goal's from its estimate)."""
+        out = self._last
+        if out is None or speed <= 0.0:
+            return np.zeros(3)
+        top = goal_v[goal_v[:, 2] >= goal_v[:, 2].max() - 1e-9].mean(axis=0)
+        Zg = float((top - k["o_c"]) @ k["R_c"][:, 2])
+        Zt = float((k["p_tool"] - k["o_c"]) @ k["R_c"][:, 2])
+        if Zg <= 1e-3 or Zt <= 1e-3:
+            return np.zeros(3)
+        p_top = self.cam.project(((top - k["o_c"]) @ k["R_c"])[None])[0]
+        # what the person sees: the tool point measured (with its noise) and the goal's top
+        x_t = np.append(self.cam.normalised(out.p_t)[0], 1.0) * Zt
+        x_g = np.append(self.cam.normalised(p_top)[0], 1.0) * Zg
+        d = x_g - x_t
+        dist = float(np.linalg.norm(d))
+        if dist < 1e-6:
+            return np.zeros(3)
+        return speed * min(1.0, dist / self.slowdown) * d / dist
+
     # ------------------------------------------------------------------ station
     def view(self) -> SlaveView:
         k = self._kin
@@ -265,17 +316,26 @@ class DualArmSlave(SlaveStation):
 
         c0 = time.perf_counter()
         self.scene.move_occluder(self._occluder_at(t))
-        if self.trackers is not None and t >= (self.frame + 1) * FRAME_PERIOD - 1e-9:
-            self.camera_frame(t)
+        if self.trackers is not None:
+            if t >= self._slot * FRAME_PERIOD - 1e-9:
+                if self.worker is None:
+                    self.camera_frame(t)
+                else:
+                    self._submit_frame(t)
+                self._slot += 1
+            if self.worker is not None:
+                self._use_latest()
         k = self.scene.kinematics(self.scene.q_ref, self.qd)
         tele = self.fsm.state != "S_S"
-        self.v_m_c = self.k_v * np.asarray(ref.x_md, float) if tele else np.zeros(3)
-        v_tele = k["R_c"] @ self.v_m_c
-        noise = None
         if self.trackers is not None:
-            goal_v, occ_v = self.trackers[0].vertices(), self.trackers[1].vertices()
+            goal_v, occ_v = self._boxes
         else:
             goal_v, occ_v = self.goal.vertices(), self.occluder.vertices(self.scene.occluder_center)
+        self.v_m_c = self.k_v * np.asarray(ref.x_md, float) if tele else np.zeros(3)
+        if tele and self.operator == "image":
+            self.v_m_c = self._image_operator(float(np.linalg.norm(self.v_m_c)), k, goal_v)
+        v_tele = k["R_c"] @ self.v_m_c
+        noise = None
         if self.noise > 0 and self.trackers is None:
             noise = self.rng.uniform(-self.noise, self.noise, (1 + 8 + 8, 2))
         x = ServoInputs(R_c=k["R_c"], o_c=k["o_c"], J_c=k["J_c"], p_tool=k["p_tool"], J_tool=k["J_tool"],
@@ -303,9 +363,34 @@ class DualArmSlave(SlaveStation):
         sc = self.scene
         k = sc.kinematics(sc.q, sc.v)
         hsv = cv2.cvtColor(sc.render(), cv2.COLOR_RGB2HSV)
-        self.frame += 1
+        self.frame = self._slot
         self.frame_t = t
-        return tuple(tr.update(hsv, k["R_c"], k["o_c"]) for tr in self.trackers)  # type: ignore[return-value]
+        self._seen = tuple(tr.update(hsv, k["R_c"], k["o_c"]) for tr in self.trackers)  # type: ignore[assignment]
+        self._boxes = (self.trackers[0].vertices(), self.trackers[1].vertices())
+        return self._seen
+
+    def _submit_frame(self, t: float) -> None:
+        """Real time: hands this frame instant's plant snapshot to the vision worker."""
+        assert self.worker is not None
+        sc = self.scene
+        k = sc.kinematics(sc.q, sc.v)
+        d = sc.plant.data
+        self.worker.submit(self._slot, t, np.asarray(d.qpos), np.asarray(d.mocap_pos), k["R_c"], k["o_c"])
+
+    def _use_latest(self) -> None:
+        """Real time: the worker's latest measurement, if newer than the one in use."""
+        assert self.worker is not None
+        m = self.worker.poll()
+        if self.worker.error is not None:
+            raise RuntimeError(f"dual_arm vision worker failed: {self.worker.error}")
+        if m is not None and m.frame != self.frame:
+            self.frame, self.frame_t = m.frame, m.t
+            self._boxes, self._seen = (m.goal, m.occluder), (m.goal_seen, m.occluder_seen)
+
+    def close(self) -> None:
+        if self.worker is not None:
+            self.worker.close()
+            self.worker = None
 
     def _measure(self) -> None:
         sc = self.scene
@@ -335,8 +420,8 @@ class DualArmSlave(SlaveStation):
             "goal_reached": bool(np.linalg.norm(k["p_tool"] - goal_top) <= self.goal_radius),
             "status": "init" if out is None else out.status,
             "frame": self.frame, "vision_age_s": 0.0 if self.trackers is None else self.t - self.frame_t,
-            "goal_seen": self.trackers is None or self.trackers[0].seen,
-            "occluder_seen": self.trackers is None or self.trackers[1].seen})]
+            "goal_seen": self.trackers is None or self._seen[0],
+            "occluder_seen": self.trackers is None or self._seen[1]})]
 
     def record(self) -> dict[str, Any]:
         k = self._kin

@@ -20,7 +20,13 @@ Constraints: joint position limits as velocity bounds, the FoV band ``p_lo <= p 
 for the tool point and the goal's centroid (first-order barriers), and the robust
 occlusion rows (5.20)-(5.22) of :mod:`.occlusion` for the tool point and the goal
 centroid against the occluder's silhouette whenever the occluder is nearer to the
-camera than the point.
+camera than the point. Not in the thesis's (5.31)-(5.38), which had the real robot's
+collision checks beside it ("the camera arm would have collided with the table", Sec.
+5.5): clearance rows keep the camera's optical centre and the tool point out of the
+occluder (its estimated corners' bounding box grown by ``clearance_camera`` /
+``clearance_tool``), ``n^T J q̇ >= -k_clear (d - d_min)`` with n the unit vector from the
+box's nearest point; without them the camera, zooming in beside a tall occluder, ends
+on it (a silhouette filling the image, an infeasible QP).
 """
 
 from __future__ import annotations
@@ -61,6 +67,10 @@ class ServoGains:
     #: Q_t,tele multiplier: at velocity level S_O's eight image tasks outnumber the camera's
     #: six d.o.f. and, at Table 5.1's weight, would slow the tool (the thesis keeps tracking)
     tele_factor: float = 10.0
+    #: clearance rows (module docstring): camera centre and tool point from the occluder's box [m]
+    clearance_camera: float = 0.08
+    clearance_tool: float = 0.02
+    k_clear: float = 2.0            # [1/s]
     #: Q_o,com and Q_o,area multiplier (on the value-to-rate conversion Q / k²): at Table
     #: 5.1's weight the occluder's push loses to keeping p_t, p_g still and S_O never ends
     occluder_factor: float = 20.0
@@ -204,14 +214,34 @@ class VisualServo:
                 occ_rows += occlusion_rows(c_g, Pc_g, poly, Ppoly, x.qd, g.t_b, g.noise, g.rate_noise)
         for r in occ_rows:
             G.append(-r.A); h.append(-r.b); kinds.append("occ")
+        lo_b, hi_b = x.occluder.min(axis=0), x.occluder.max(axis=0)
+        for pt, J, d_min in ((x.o_c, x.J_c[:3], g.clearance_camera), (x.p_tool, x.J_tool, g.clearance_tool)):
+            if d_min <= 0:
+                continue
+            near = np.clip(pt, lo_b, hi_b)
+            dv = pt - near
+            d = float(np.linalg.norm(dv))
+            if d < 1e-9 or d > d_min + 0.1:
+                continue  # inside (nothing sensible to push along) or far: no row
+            G.append(-(dv / d) @ J); h.append(g.k_clear * (d - d_min)); kinds.append("clear")
         lb = np.maximum(-g.qd_max, g.k_limit * (x.q_lower - x.q))
         ub = np.minimum(g.qd_max, g.k_limit * (x.q_upper - x.q))
         Gm = np.array(G) if G else None
         hm = np.array(h) if h else None
+        if Gm is not None:
+            # unit rows: the same feasible set, but the occlusion rows of a silhouette vertex
+            # near the camera plane reach 1e10 and the interior-point solver then fails
+            nrm = np.linalg.norm(Gm, axis=1)
+            nrm[nrm < 1e-12] = 1.0
+            Gm, hm = Gm / nrm[:, None], hm / nrm
         sol = solve_qp(H, f, Gm, hm, lb=lb, ub=np.maximum(ub, lb), solver=self.solver)
         status = "ok"
+        if sol is None and Gm is not None:
+            # infeasible (rows that conflict: FoV, occlusion, clearance near the occluder):
+            # the same QP with every row softened by a slack, the FoV rows cheapest to give
+            sol, status = self._relaxed(H, f, Gm, hm, lb, np.maximum(ub, lb), kinds), "relaxed"
         if sol is None:
-            # infeasible (e.g. noise put the point on the polygon): hold still, say so
+            # still nothing: hold still, say so
             sol, status = np.zeros(n), "infeasible"
         occ_active = fov_active = False
         min_occ = math.inf
@@ -230,6 +260,27 @@ class VisualServo:
         return ServoOutput(qd=np.asarray(sol, float), status=status, p_t=p_t, p_g=c_g, a_g=float(a_g), p_o=c_o,
                            a_o=float(a_o), occluder_poly=poly, occlusion_active=occ_active, fov_active=fov_active,
                            path_clear=clear, min_occlusion_value=min_occ, fsm_inputs=fin)
+
+    #: slack weights of the relaxed QP per row kind (a FoV band gives way before an
+    #: occlusion or a clearance row)
+    SLACK_WEIGHT = {"fov": 1e2, "occ": 1e6, "clear": 1e6}
+
+    def _relaxed(self, H: np.ndarray, f: np.ndarray, G: np.ndarray, h: np.ndarray, lb: np.ndarray,
+                 ub: np.ndarray, kinds: list[str]) -> np.ndarray | None:
+        """min ½ q̇ᵀHq̇ + fᵀq̇ + ½ Σ w_k s_k² s.t. G q̇ − s <= h, s >= 0, lb <= q̇ <= ub."""
+        from qpsolvers import solve_qp
+
+        n, m = len(f), len(h)
+        w = np.array([self.SLACK_WEIGHT[k] for k in kinds])
+        Ha = np.zeros((n + m, n + m))
+        Ha[:n, :n] = H
+        Ha[n:, n:] = np.diag(w)
+        fa = np.concatenate([f, np.zeros(m)])
+        Ga = np.hstack([G, -np.eye(m)])
+        la = np.concatenate([lb, np.zeros(m)])
+        ua = np.concatenate([ub, np.full(m, 1e9)])
+        sol = solve_qp(Ha, fa, Ga, h, lb=la, ub=ua, solver=self.solver)
+        return None if sol is None else np.asarray(sol[:n], float)
 
     def _tool(self, x: ServoInputs) -> tuple[np.ndarray, np.ndarray]:
         p_t, P_ct, P_tt, _ = tool_point_features(self.cam, x.R_c, x.o_c, x.J_c, x.p_tool, x.J_tool)
