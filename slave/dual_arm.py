@@ -41,9 +41,11 @@ steers from what the camera shows, closed loop, as a person at the screen would:
 master's script gives only how hard they push (the speed ``k_v |x_m^d|``, and when),
 the direction is from the tool point towards the goal's top in the image, in depth
 towards the goal's (its estimated depth: the person judges it from the goal's known
-size), slowing within ``approach_slowdown`` [m] of it. The person does not know the
-occluder's constraint: they go straight at the goal, behind the occluder if it lies
-across, which is what the thesis's operator tries (Figs. 5.6b, 5.10).
+size), slowing within ``approach_slowdown`` [m] of it; a way that would run into the
+occluder goes round it (past the corner of its footprint, 5 cm off, of the shorter way).
+The person does not know the occlusion constraint: they go straight at the goal, behind
+the occluder if it lies across the image, which is what the thesis's operator tries
+(Figs. 5.6b, 5.10).
 
 Logged: ``/vision`` each tick (state, features, the mj_ray judge of occlusion,
 camera-frame master and tool velocities), read by the summary's ``vision`` block.
@@ -304,7 +306,50 @@ class DualArmSlave(SlaveStation):
         dist = float(np.linalg.norm(d))
         if dist < 1e-6:
             return np.zeros(3)
+        aim = self._around_occluder(k["o_c"] + k["R_c"] @ x_t, k["o_c"] + k["R_c"] @ x_g)
+        if aim is not None:
+            # a person does not drive the tool into the object: past the nearer side of it
+            d = k["R_c"].T @ aim
+            return speed * d / max(float(np.linalg.norm(d)), 1e-9)
         return speed * min(1.0, dist / self.slowdown) * d / dist
+
+    def _around_occluder(self, tool: np.ndarray, goal: np.ndarray, margin: float = 0.05) -> np.ndarray | None:
+        """World direction past the occluder when the straight way from ``tool`` to ``goal``
+        crosses its footprint (grown by ``margin``) below its top, else None: towards the
+        first corner of the shortest way round (the footprint's corners, a little further
+        out, through one or two of them)."""
+        occ = self._boxes[1] if self.trackers is not None else self.occluder.vertices(self.scene.occluder_center)
+        lo, hi = occ.min(axis=0)[:2] - margin, occ.max(axis=0)[:2] + margin
+        top = float(occ[:, 2].max()) + margin
+
+        def crosses(a: np.ndarray, b: np.ndarray) -> bool:
+            s = np.linspace(0.0, 1.0, 25)[:, None]
+            seg = a[None, :2] + s * (b[:2] - a[:2])[None, :]
+            return bool(np.any(np.all((seg > lo) & (seg < hi), axis=1)))
+
+        if tool[2] >= top or not crosses(tool, goal):
+            return None
+        m = 0.2 * margin
+        corners = [np.array([x, y]) for x, y in ((lo[0] - m, lo[1] - m), (hi[0] + m, lo[1] - m),
+                                                  (hi[0] + m, hi[1] + m), (lo[0] - m, hi[1] + m))]
+        t2, g2 = tool[:2], goal[:2]
+        best, first = np.inf, None
+        for i, c in enumerate(corners):
+            if np.linalg.norm(c - t2) < 0.01 or crosses(tool, np.append(c, 0)):
+                continue
+            for path in ([c], [c, corners[(i + 1) % 4]], [c, corners[(i - 1) % 4]]):
+                if crosses(np.append(path[-1], 0), goal):
+                    continue
+                pts = [t2, *path, g2]
+                L = sum(float(np.linalg.norm(b - a)) for a, b in zip(pts[:-1], pts[1:]))
+                if L < best:
+                    best, first = L, c
+        if first is None:
+            # at a corner already: on to the next one towards the goal
+            here = min(range(4), key=lambda i: float(np.linalg.norm(corners[i] - t2)))
+            nxt = min((corners[(here + 1) % 4], corners[(here - 1) % 4]), key=lambda c: float(np.linalg.norm(g2 - c)))
+            first = nxt
+        return np.array([first[0] - tool[0], first[1] - tool[1], 0.0])
 
     # ------------------------------------------------------------------ station
     def view(self) -> SlaveView:

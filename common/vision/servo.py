@@ -25,8 +25,9 @@ collision checks beside it ("the camera arm would have collided with the table",
 5.5): clearance rows keep the camera's optical centre and the tool point out of the
 occluder (its estimated corners' bounding box grown by ``clearance_camera`` /
 ``clearance_tool``), ``n^T J q̇ >= -k_clear (d - d_min)`` with n the unit vector from the
-box's nearest point; without them the camera, zooming in beside a tall occluder, ends
-on it (a silhouette filling the image, an infeasible QP).
+box's nearest point, and every occluder corner at a depth Z >= ``z_front`` in front of
+the camera; without them the camera, zooming in beside a tall occluder, ends on it or
+below its top (a silhouette filling the image, an infeasible QP).
 """
 
 from __future__ import annotations
@@ -71,6 +72,7 @@ class ServoGains:
     clearance_camera: float = 0.08
     clearance_tool: float = 0.02
     k_clear: float = 2.0            # [1/s]
+    z_front: float = 0.05           # [m] the occluder's corners at least this far in front of the camera
     #: Q_o,com and Q_o,area multiplier (on the value-to-rate conversion Q / k²): at Table
     #: 5.1's weight the occluder's push loses to keeping p_t, p_g still and S_O never ends
     occluder_factor: float = 20.0
@@ -224,6 +226,17 @@ class VisualServo:
             if d < 1e-9 or d > d_min + 0.1:
                 continue  # inside (nothing sensible to push along) or far: no row
             G.append(-(dv / d) @ J); h.append(g.k_clear * (d - d_min)); kinds.append("clear")
+        # the occluder in front of the camera: every corner's depth Z >= z_front (a corner
+        # behind the image plane has no projection: the silhouette would be unbounded);
+        # Z = (P - o_c)·z_c, Ż = -z_c·v_c + (z_c × (P - o_c))·ω_c
+        zc = x.R_c[:, 2]
+        for P in x.occluder:
+            r = P - x.o_c
+            Z = float(r @ zc)
+            if Z > g.z_front + 0.1:
+                continue
+            row = np.concatenate([-zc, np.cross(zc, r)]) @ x.J_c
+            G.append(-row); h.append(g.k_clear * (Z - g.z_front)); kinds.append("clear")
         lb = np.maximum(-g.qd_max, g.k_limit * (x.q_lower - x.q))
         ub = np.minimum(g.qd_max, g.k_limit * (x.q_upper - x.q))
         Gm = np.array(G) if G else None
