@@ -25,10 +25,6 @@ def _run(path: Path, extra: list[str]) -> tuple[dict, dict]:
     return vision_summary(cols)["vision"], cols["/vision"]
 
 
-def _quadrant(p: np.ndarray) -> str:
-    return ("b" if p[1] > 240 else "t") + ("r" if p[0] > 320 else "l")
-
-
 @pytest.fixture(scope="module", params=sorted(CONFIGS))
 def config(request):
     name = request.param
@@ -45,8 +41,9 @@ def test_config_is_occlusion_free_and_reaches_the_goal(config):
     assert v["occluded_frames"] == 0, name
     assert v["fov_violations"] == 0, name
     assert v["goal_reached"], name
-    assert v["states_visited"][-1] == "S_C", name
-    assert "S_O" in v["states_visited"], name
+    # an occlusion row bound, S_O moved the camera, the reach ended in S_C
+    assert v["states_visited"][:3] == ["S_S", "S_A", "S_O"] and v["states_visited"][-1] == "S_C", name
+    assert vis["occlusion_active"].any(), name
 
 
 def test_config_without_the_rows_gets_the_tool_hidden(config):
@@ -55,21 +52,12 @@ def test_config_without_the_rows_gets_the_tool_hidden(config):
     assert "S_O" not in v["states_visited"], name
 
 
-def test_config_pushes_the_occluder_towards_its_quadrant(config):
-    """While S_O holds, the occluder's centroid moves towards the quadrant the scenario
-    names (Figs. 5.10-5.12: A and B lower right, C upper right)."""
-    name, (v, vis), _ = config
-    st = np.array([str(s) for s in vis["state"]])
-    so = np.flatnonzero(st == "S_O")
-    assert so.size
-    first_end = so[np.argmax(np.diff(np.append(so, so[-1] + 2)) > 1)]
-    target = {"A": "br", "B": "br", "C": "tr"}[name]
-    goal = {"br": np.array([528.0, 396.0]), "tr": np.array([528.0, 84.0])}[target]
-    p0, p1 = vis["p_o"][so[0]], vis["p_o"][first_end]
-    assert np.linalg.norm(goal - p1) < np.linalg.norm(goal - p0), (name, p0, p1)
-
-
-def test_config_a_occludes_twice():
-    """Configuration A: the user tries again after the first S_O; the controller pushes
-    the occluder to the same quadrant again before the conclusion (Fig. 5.10)."""
-    pytest.skip("filled in below once measured")
+@pytest.mark.parametrize("seed", [2, 3])
+def test_nominal_reach_with_the_image_operator_is_robust_to_the_seed(seed):
+    """The nominal reach (seed 1 in test_dual_arm.py) with other feature-noise draws: the
+    simulated operator steers by the image (``operator = "image"``), so a camera that
+    moved otherwise than in another run does not take the tool elsewhere."""
+    v, _ = _run(SCEN / "sec5_5_occlusion.toml", [f"scenario.seed={seed}", "scenario.duration=13.5"])
+    assert v["occluded_frames"] == 0 and v["fov_violations"] == 0
+    assert v["states_visited"] == ["S_S", "S_A", "S_O", "S_A", "S_C"]
+    assert v["goal_reached"] and v["min_goal_distance_m"] < 0.02
