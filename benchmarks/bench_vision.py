@@ -6,7 +6,7 @@ vision mode projects known models inside the controller step; a second run in th
 ``render`` mode times the vision step of each 20 Hz frame (MuJoCo offscreen render,
 then HSV segmentation + solvePnP of the goal and the occluder) and the ticks again.
 Last, the render mode in real time: ticks paced at 250 Hz on the wall clock, the vision
-on its worker thread (``camera.worker``, the default on the real-time clock) against the
+in its worker process (``camera.worker``, the default on the real-time clock) against the
 same paced run with the vision on the control thread: the controller tick p50/p99, the
 ticks over the 4 ms period, frames done / skipped and the age of the measurement used.
 
@@ -108,7 +108,7 @@ def bench_realtime(duration: float, worker: bool) -> None:
         age.append(s.extra_records()[0][1]["vision_age_s"])
     tk = np.array(tick[250:])  # after the first second (GL context, first frames)
     over = int((tk > s.dt).sum())
-    where = "worker thread" if worker else "control thread"
+    where = "worker process" if worker else "control thread"
     extra = (f", frames done {s.worker.done}, skipped (worker busy) {s.worker.skipped}" if s.worker is not None
              else f", frames {s.frame + 1}")
     print(f"real time, render mode, vision on the {where}: controller tick {_pct(tk)}, {over} of {tk.size} ticks "

@@ -46,7 +46,7 @@ class VisionWorker:
     A process, not a thread: MuJoCo's render call holds the interpreter lock for its
     whole duration (tens of ms with a software GL), which would stall the control thread
     as much as rendering on it. It runs at a lower priority (nice +10) than the control
-    loop. The worker is started (``spawn``) and its GL context made
+    loop, and a software GL (llvmpipe) renders on one thread. The worker is started (``spawn``) and its GL context made
     before the constructor returns, so the run starts with it ready.
 
     Args:
@@ -128,8 +128,10 @@ def _serve(conn: Any, model: Any, image_size: tuple[int, int], trackers: tuple[A
     try:
         import os
 
-        # the vision yields to the control loop where both share a core
+        # the vision yields to the control loop where both share a core; a software GL
+        # (Mesa llvmpipe, no GPU) renders on one thread, not one per core
         os.nice(_NICE)
+        os.environ.setdefault("LP_NUM_THREADS", "1")
         import cv2
         import mujoco
 

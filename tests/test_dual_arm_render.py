@@ -10,6 +10,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
 SCEN = "deploy/scenarios/sec5_5_occlusion.toml"
 
@@ -99,3 +101,38 @@ def test_nominal_reach_in_render_mode_is_occlusion_free():
     assert r["age_min"] < 0.0041 and 0.048 <= r["age_max"] <= 0.0521
     # the occluder is measured once in view (it starts out of the image)
     assert r["occluder_seen"] > 1000 and r["goal_missed"] < 50
+
+
+WORKER = f"""
+import json, numpy as np
+from teleop.channel.schemes.base import SlaveReference
+from teleop.common.runtime.scenario import load_scenario
+from teleop.slave.dual_arm import DualArmSlave
+z = np.zeros(3)
+ref = SlaveReference(z, z, z, z)
+out = {{}}
+for worker in (False, True):
+    s = DualArmSlave(load_scenario("{SCEN}", ['slave.options.camera.mode="render"',
+                                              f"slave.options.camera.worker={{'true' if worker else 'false'}}"]))
+    s.step(0.0, s.dt, ref, 0.0)
+    rec0 = s.extra_records()[0][1]
+    if worker:
+        assert s.worker.wait_idle(60.0)
+        s._use_latest()
+    out[str(worker)] = {{"boxes": [b.tolist() for b in s._boxes], "seen": list(s._seen), "frame": s.frame,
+                        "frame0": rec0["frame"], "has_worker": s.worker is not None}}
+    s.close()
+print(json.dumps(out))
+"""
+
+
+def test_vision_worker_measures_what_the_synchronous_frame_does():
+    """Real time puts render + segmentation + PnP in a worker process (``camera.worker``):
+    its measurement of a plant snapshot is the synchronous frame's, and the tick that
+    hands the snapshot over goes on with the measurement before (frame -1: the priors)."""
+    out = _run(WORKER)
+    sync, asyn = out["False"], out["True"]
+    assert not sync["has_worker"] and asyn["has_worker"]
+    assert sync["frame0"] == 0 and asyn["frame0"] == -1
+    assert asyn["frame"] == 0 and asyn["seen"] == sync["seen"] and sync["seen"][0]   # the goal (the occluder may be out of view)
+    np.testing.assert_allclose(np.array(asyn["boxes"]), np.array(sync["boxes"]), atol=1e-9)
