@@ -30,7 +30,10 @@ optical axis: 90 = sideways, Fig. 5.11; 180 = upside down, Fig. 5.12), ``camera_
 ``occluder`` {center, size, path = [[t, x, y, z], ...] (piecewise-linear, Fig. 5.9)},
 ``camera`` {width, height, focal, noise, mode}, ``occlusion`` (bool, default true: the
 occlusion rows; false shows what they do), ``t_b`` [s], ``feature_noise`` ρ_p [px],
-``rate_noise`` ρ_v [px/s] (5.19), ``occluder_quadrant`` ("auto" | "tl" | "tr" | "bl" |
+``rate_noise`` ρ_v [px/s] (5.19), ``clearance`` (bool, default true in the geometric
+mode, false in the render mode: the servo's clearance rows of the camera and the tool
+from the occluder, :mod:`~teleop.common.vision.servo`; fed the PnP estimate they
+misfire, see README), ``occluder_quadrant`` ("auto" | "tl" | "tr" | "bl" |
 "br": where S_O pushes the occluder's centroid), ``goal_radius`` [m] (reached when the
 tool is this close to the goal's top), ``solver``, ``operator`` ("script" | "image", below).
 
@@ -129,7 +132,7 @@ def _pad8(poly: np.ndarray) -> np.ndarray:
 
 _KNOWN = {"camera_roll", "camera_base", "tool_base", "q0", "velocity_scale", "goal", "occluder", "camera", "occlusion", "t_b",
           "feature_noise", "rate_noise", "occluder_quadrant", "goal_radius", "solver", "operator",
-          "approach_slowdown"}
+          "approach_slowdown", "clearance"}
 
 
 class DualArmSlave(SlaveStation):
@@ -205,13 +208,16 @@ class DualArmSlave(SlaveStation):
 
             prepare_offscreen_gl(True)
         self.cam = PinholeCamera(w, h, f, f, w / 2.0, h / 2.0)
+        clearance = o.get("clearance", self.mode == "geometric")
+        if not isinstance(clearance, bool):
+            raise ConfigError(f"{key}.clearance", f"must be true or false, got {clearance!r}")
         occlusion = o.get("occlusion", True)
         if not isinstance(occlusion, bool):
             raise ConfigError(f"{key}.occlusion", f"must be true or false, got {occlusion!r}")
         gains = ServoGains(t_b=number(o.get("t_b", 0.3), f"{key}.t_b", lo=0.0, lo_open=True),
                            noise=number(o.get("feature_noise", 2.0), f"{key}.feature_noise", lo=0.0),
                            rate_noise=number(o.get("rate_noise", 20.0), f"{key}.rate_noise", lo=0.0),
-                           occlusion=occlusion, fov_upper=(w - 32.0, h - 24.0))
+                           occlusion=occlusion, fov_upper=(w - 32.0, h - 24.0), clearance=clearance)
         self.quadrant = choice(o.get("occluder_quadrant", "auto"), f"{key}.occluder_quadrant",
                                ("auto", "tl", "tr", "bl", "br"))
         self.goal_radius = number(o.get("goal_radius", 0.04), f"{key}.goal_radius", lo=0.0, lo_open=True)

@@ -25,8 +25,8 @@ collision checks beside it ("the camera arm would have collided with the table",
 5.5): clearance rows keep the camera's optical centre and the tool point out of the
 occluder (its estimated corners' bounding box grown by ``clearance_camera`` /
 ``clearance_tool``), ``n^T J q̇ >= -k_clear (d - d_min)`` with n the unit vector from the
-box's nearest point, and every occluder corner at a depth Z >= ``z_front`` in front of
-the camera; without them the camera, zooming in beside a tall occluder, ends on it or
+box's nearest point, and every occluder corner within ``front_radius`` of the optical
+axis at a depth Z >= ``z_front`` in front of the camera; without them the camera, zooming in beside a tall occluder, ends on it or
 below its top (a silhouette filling the image, an infeasible QP).
 """
 
@@ -68,11 +68,13 @@ class ServoGains:
     #: Q_t,tele multiplier: at velocity level S_O's eight image tasks outnumber the camera's
     #: six d.o.f. and, at Table 5.1's weight, would slow the tool (the thesis keeps tracking)
     tele_factor: float = 10.0
-    #: clearance rows (module docstring): camera centre and tool point from the occluder's box [m]
+    #: clearance rows (module docstring): on/off; camera centre and tool point from the occluder's box [m]
+    clearance: bool = True
     clearance_camera: float = 0.08
     clearance_tool: float = 0.02
     k_clear: float = 2.0            # [1/s]
-    z_front: float = 0.05           # [m] the occluder's corners at least this far in front of the camera
+    z_front: float = 0.05           # [m] the occluder's corners at least this far in front of the camera ...
+    front_radius: float = 0.15      # [m] ... those within this distance of its optical axis
     #: Q_o,com and Q_o,area multiplier (on the value-to-rate conversion Q / k²): at Table
     #: 5.1's weight the occluder's push loses to keeping p_t, p_g still and S_O never ends
     occluder_factor: float = 20.0
@@ -118,6 +120,8 @@ class ServoOutput:
     path_clear: bool
     min_occlusion_value: float
     fsm_inputs: FsmInputs
+    #: kinds of the inequality rows that bind ("fov", "occ", "clear")
+    binding: tuple[str, ...] = ()
 
 
 def camera_roll(R0: np.ndarray, R: np.ndarray) -> float:
@@ -152,13 +156,21 @@ class VisualServo:
             po_v = po_v + noise[1 + m:1 + m + len(po_v)]
         hg = convex_hull(pg_v)
         a_g, c_g, Pa_g, Pc_g = polygon_features(pg_v[hg], Pg_v[hg])
-        ho = convex_hull(po_v)
+        # corners at or behind the image plane have no projection (a camera gone down
+        # beside the occluder): its silhouette is that of the corners in front, and with
+        # fewer than three of those it is out of view
+        front = Zo > 0.5 * g.z_front
+        occ_in_view = int(front.sum()) >= 3
+        if not occ_in_view:
+            front[:] = True
+        ho_idx = np.flatnonzero(front)
+        ho = ho_idx[convex_hull(po_v[ho_idx])]
         poly, Ppoly = po_v[ho], Po_v[ho]
         # the occluder's area and centroid as the image shows them (clipped to it); the
         # occlusion rows keep the whole silhouette
         cp, cP = clip_polygon(poly, Ppoly, (0.0, 0.0), (float(cam.width), float(cam.height)))
         a_o, c_o, Pa_o, Pc_o = polygon_features(cp, cP) if len(cp) else polygon_features(poly, Ppoly)
-        if not len(cp):
+        if not len(cp) or not occ_in_view:
             a_o, Pa_o = 0.0, np.zeros_like(Pa_o)
         Jcc = camera_jacobian(x.R_c, x.J_c)
         tasks: list[tuple[np.ndarray, np.ndarray, float]] = []
@@ -207,8 +219,8 @@ class VisualServo:
                 G.append(-Pm[k]); h.append(g.k_fov * (pt[k] - lo[k])); kinds.append("fov")
                 G.append(Pm[k]); h.append(g.k_fov * (hi[k] - pt[k])); kinds.append("fov")
         occ_rows: list[EdgeRow] = []
-        if g.occlusion and "occlusion" in STATE_TASKS[state]["constraints"]:
-            z_occ = float(Zo.min())
+        if g.occlusion and occ_in_view and "occlusion" in STATE_TASKS[state]["constraints"]:
+            z_occ = float(Zo[front].min())
             z_t = float((x.p_tool - x.o_c) @ x.R_c[:, 2])
             if z_occ < z_t:
                 occ_rows += occlusion_rows(p_t, P_t, poly, Ppoly, x.qd, g.t_b, g.noise, g.rate_noise)
@@ -218,7 +230,7 @@ class VisualServo:
             G.append(-r.A); h.append(-r.b); kinds.append("occ")
         lo_b, hi_b = x.occluder.min(axis=0), x.occluder.max(axis=0)
         for pt, J, d_min in ((x.o_c, x.J_c[:3], g.clearance_camera), (x.p_tool, x.J_tool, g.clearance_tool)):
-            if d_min <= 0:
+            if not g.clearance or d_min <= 0:
                 continue
             near = np.clip(pt, lo_b, hi_b)
             dv = pt - near
@@ -230,11 +242,11 @@ class VisualServo:
         # behind the image plane has no projection: the silhouette would be unbounded);
         # Z = (P - o_c)·z_c, Ż = -z_c·v_c + (z_c × (P - o_c))·ω_c
         zc = x.R_c[:, 2]
-        for P in x.occluder:
+        for P in x.occluder if g.clearance else ():
             r = P - x.o_c
             Z = float(r @ zc)
-            if Z > g.z_front + 0.1:
-                continue
+            if Z > g.z_front + 0.1 or float(np.linalg.norm(r - Z * zc)) > g.front_radius:
+                continue  # far in front, or off to the side (the camera may go down beside it)
             row = np.concatenate([-zc, np.cross(zc, r)]) @ x.J_c
             G.append(-row); h.append(g.k_clear * (Z - g.z_front)); kinds.append("clear")
         lb = np.maximum(-g.qd_max, g.k_limit * (x.q_lower - x.q))
@@ -257,22 +269,24 @@ class VisualServo:
             # still nothing: hold still, say so
             sol, status = np.zeros(n), "infeasible"
         occ_active = fov_active = False
+        bound: tuple[str, ...] = ()
         min_occ = math.inf
         if Gm is not None:
             slack = hm - Gm @ sol
             scale = 1.0 + np.abs(hm) + np.linalg.norm(Gm, axis=1) * (1.0 + np.linalg.norm(sol))
             binding = slack <= 1e-6 * scale
             kinds_a = np.array(kinds)
+            bound = tuple(sorted(set(kinds_a[binding].tolist())))
             occ_active = bool(np.any(binding & (kinds_a == "occ")))
             fov_active = bool(np.any(binding & (kinds_a == "fov")))
             if occ_rows:
                 min_occ = float(min(r.value for r in occ_rows))
-        clear = not segment_crosses_polygon(p_t, c_g, poly)
+        clear = not occ_in_view or not segment_crosses_polygon(p_t, c_g, poly)
         fin = FsmInputs(e_t=float(np.linalg.norm(e_t)), e_g_com=float(np.linalg.norm(e_g)), a_g=float(a_g),
                         a_o=float(a_o), fov_active=fov_active, occlusion_active=occ_active, path_clear=clear)
         return ServoOutput(qd=np.asarray(sol, float), status=status, p_t=p_t, p_g=c_g, a_g=float(a_g), p_o=c_o,
                            a_o=float(a_o), occluder_poly=poly, occlusion_active=occ_active, fov_active=fov_active,
-                           path_clear=clear, min_occlusion_value=min_occ, fsm_inputs=fin)
+                           path_clear=clear, min_occlusion_value=min_occ, fsm_inputs=fin, binding=bound)
 
     #: slack weights of the relaxed QP per row kind (a FoV band gives way before an
     #: occlusion or a clearance row)
