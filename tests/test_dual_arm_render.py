@@ -136,3 +136,15 @@ def test_vision_worker_measures_what_the_synchronous_frame_does():
     assert sync["frame0"] == 0 and asyn["frame0"] == -1
     assert asyn["frame"] == 0 and asyn["seen"] == sync["seen"] and sync["seen"][0]   # the goal (the occluder may be out of view)
     np.testing.assert_allclose(np.array(asyn["boxes"]), np.array(sync["boxes"]), atol=1e-9)
+
+
+def test_moving_occluder_in_render_mode_with_its_measurement_error_as_rate_noise():
+    """Fig. 5.9 measured from the images: the occluder enters cut by the image border
+    (PnP a few cm off) and is seen every 50 ms; with that error counted in the robust
+    rows' unmodelled image motion (rate_noise 150 px/s, (5.19)) it never hides the tool."""
+    script = NOMINAL.replace(SCEN, "deploy/scenarios/sec5_5_moving_occluder.toml").replace(
+        "'slave.options.camera.mode=\"render\"'", "'slave.options.camera.mode=\"render\"', 'slave.options.rate_noise=150'")
+    assert "rate_noise=150" in script and "moving_occluder" in script
+    r = _run(script)
+    assert r["occluded"] == 0 and r["fov"] == 0
+    assert r["states"][:3] == ["S_S", "S_A", "S_O"] and r["states"][-1] == "S_C" and r["reached"]
