@@ -61,3 +61,18 @@ def test_nominal_reach_with_the_image_operator_is_robust_to_the_seed(seed):
     assert v["occluded_frames"] == 0 and v["fov_violations"] == 0
     assert v["states_visited"] == ["S_S", "S_A", "S_O", "S_A", "S_C"]
     assert v["goal_reached"] and v["min_goal_distance_m"] < 0.02
+
+
+@pytest.mark.parametrize("override, key", [
+    ('slave.options.operator="eyes"', "slave.options.operator"),
+    ("slave.options.approach_slowdown=0", "slave.options.approach_slowdown"),
+    ("slave.options.clearance=2", "slave.options.clearance"),
+    ("slave.options.camera.worker=1", "slave.options.camera.worker"),
+])
+def test_bad_new_options_name_their_key(override, key):
+    from teleop.common.errors import ConfigError
+    from teleop.slave.dual_arm import DualArmSlave
+
+    with pytest.raises(ConfigError) as e:
+        DualArmSlave(load_scenario(SCEN / "sec5_5_config_b.toml", [override]))
+    assert e.value.key == key
