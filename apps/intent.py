@@ -45,10 +45,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     t.add_argument("--augment", type=int, default=0, help="extra generated trajectories for the classifiers")
     t.add_argument("--lm-epochs", type=int, default=40)
     t.add_argument("--lm-trajectories", type=int, default=1000)
+    t.add_argument("--lm-seconds", type=float, default=None, help="time budget of each LM run [s]")
     t.add_argument("--epochs", type=int, default=150, help="classifier epochs at most")
     t.add_argument("--lstm-hidden", type=int, default=25)
     t.add_argument("--srn-hidden", type=int, default=25)
-    t.add_argument("--resume", action="store_true", help="start the classifiers from the weights in --out")
+    t.add_argument("--resume", action="store_true", help="start from the weights in --out (warm restart)")
     t.add_argument("--augment-seed", type=int, default=99, help="salt of the extra trajectories' seed")
     t.add_argument("--lr-lstm", type=float, default=0.5)
     t.add_argument("--only", nargs="+", choices=["predictor", "predictor_pos", "srn", "lstm"], default=None,
@@ -104,7 +105,7 @@ def _train(args: argparse.Namespace) -> int:
 
     tr, va = load_data(_set_path(args.data, "train")), load_data(_set_path(args.data, "val"))
     opts = TrainOptions(seed=args.seed, augment=args.augment, lm_epochs=args.lm_epochs,
-                        lm_trajectories=args.lm_trajectories, classifier_epochs=args.epochs,
+                        lm_trajectories=args.lm_trajectories, lm_seconds=args.lm_seconds, classifier_epochs=args.epochs,
                         lstm_hidden=args.lstm_hidden, srn_hidden=args.srn_hidden,
                         resume=args.resume, augment_seed=args.augment_seed, lr_lstm=args.lr_lstm,
                         **({'networks': tuple(args.only)} if args.only else {}))

@@ -43,6 +43,15 @@ def test_lm_training_converges_and_beats_a_constant_prediction(small) -> None:
     assert min(val) < hold
 
 
+def test_lm_stops_at_its_time_budget(small) -> None:
+    tr, va, norm = small
+    torch.manual_seed(0)
+    sub = tr.subset(slice(0, 10))
+    res = train_predictor_lm(PredictorSRN(), predictor_io(sub, norm), predictor_io(va, norm), max_epochs=50,
+                             max_seconds=0.0)
+    assert res.epochs == 1 and res.stopped.startswith("time budget")
+
+
 def test_position_only_predictor_has_one_hidden_layer_of_12() -> None:
     net = PredictorSRN(hidden=12, use_velocity=False)
     y, s = net(torch.zeros(2, 5, 6, dtype=torch.float32))
@@ -82,6 +91,33 @@ def test_saved_models_reload_to_identical_outputs(small, tmp_path) -> None:
             a = net.to(dt)(torch.as_tensor(inp, dtype=dt))[0]
             b = back.net(torch.as_tensor(inp, dtype=dt))[0]
         torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
+def test_classifier_input_standardisation_is_saved_and_old_files_load(small, tmp_path) -> None:
+    tr, va, norm = small
+    x = classifier_inputs(va, norm, None)
+    mean, std = x[va.mask].mean(0), x[va.mask].std(0)
+    torch.manual_seed(3)
+    net = ClassifierLSTM(12, 8, 4)
+    xt = torch.as_tensor(x, dtype=torch.float32)
+    with torch.no_grad():
+        raw = net(xt)[0]
+        net.standardise(mean, std)
+        std_out = net(xt)[0]
+        # the same as the unstandardised network on standardised inputs
+        ref = ClassifierLSTM(12, 8, 4)
+        ref.load_state_dict({**net.state_dict(), "in_shift": torch.zeros(12), "in_scale": torch.ones(12)})
+        expect = ref(torch.as_tensor((x - mean) / np.where(std < 1e-6, 1, std), dtype=torch.float32))[0]
+    assert not torch.allclose(raw, std_out)
+    torch.testing.assert_close(std_out, expect, rtol=1e-5, atol=1e-5)
+    save_model(net, tmp_path / "c", norm)
+    back = load_model(tmp_path / "c")
+    torch.testing.assert_close(back.net.in_scale, net.in_scale, rtol=0, atol=0)
+    # a weights file written before the buffers existed loads as the identity standardisation
+    with np.load(tmp_path / "c.npz") as z:
+        np.savez(tmp_path / "c.npz", **{k: z[k] for k in z.files if not k.startswith("in_")})
+    old = load_model(tmp_path / "c")
+    assert float(old.net.in_scale.sum()) == 12 and float(old.net.in_shift.abs().sum()) == 0
 
 
 def test_online_estimator_matches_the_batch_run(small, tmp_path) -> None:

@@ -69,6 +69,9 @@ def load_model(path: str | Path) -> LoadedModel:
     net = net.double() if doc.get("dtype") == "float64" else net.float()
     with np.load(npz) as z:
         state = {k: torch.as_tensor(z[k]) for k in z.files}
+    for k in ("in_shift", "in_scale"):  # files from before the classifiers' input standardisation
+        if k in net.state_dict() and k not in state:
+            state[k] = net.state_dict()[k]
     net.load_state_dict(state)
     net.eval()
     meta = {k: v for k, v in doc.items() if k not in ("format", "kind", "config", "normaliser", "dtype")}

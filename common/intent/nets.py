@@ -11,6 +11,12 @@
 Every ``forward(x, state=None) -> (y, state)`` carries its recurrent state, so running a
 sequence step by step gives the same outputs as running it whole. The classifiers
 return log-probabilities (log-softmax) of the goal classes G0..Gn.
+
+The classifiers standardise their inputs first, (x - shift) / scale per feature, with
+fixed buffers set from the training samples (:meth:`_Standardised.standardise`): the
+min-max normalised velocities have a spread of about 0.07 against about 0.5 for the
+positions, which slows SGD down. The buffers are part of the weights file, so a saved
+model carries them; the function class is unchanged (an affine map of the inputs).
 """
 
 from __future__ import annotations
@@ -63,12 +69,31 @@ class PredictorSRN(nn.Module):
         return torch.stack(ys, dim=1), s
 
 
-class ClassifierSRN(nn.Module):
+class _Standardised(nn.Module):
+    """Input standardisation buffers of a classifier (identity until :meth:`standardise`)."""
+
+    def _init_standardisation(self, n_in: int) -> None:
+        self.register_buffer("in_shift", torch.zeros(n_in))
+        self.register_buffer("in_scale", torch.ones(n_in))
+
+    @torch.no_grad()
+    def standardise(self, mean, std) -> None:
+        """Set the input shift and scale (per feature; a scale below 1e-6 is taken as 1)."""
+        std = torch.as_tensor(std, dtype=self.in_scale.dtype)
+        self.in_shift.copy_(torch.as_tensor(mean, dtype=self.in_shift.dtype))
+        self.in_scale.copy_(torch.where(std < 1e-6, torch.ones_like(std), std))
+
+    def _standardised(self, x: "torch.Tensor") -> "torch.Tensor":
+        return (x - self.in_shift) / self.in_scale
+
+
+class ClassifierSRN(_Standardised):
     """Elman classifier with hidden-state and output feedback (Fig. 6.5 top)."""
 
     def __init__(self, n_in: int = 12, hidden: int = 25, n_classes: int = 4) -> None:
         super().__init__()
         self.config = {"n_in": n_in, "hidden": hidden, "n_classes": n_classes}
+        self._init_standardisation(n_in)
         self.n_classes = n_classes
         self.inp = nn.Linear(n_in + n_classes, hidden)
         self.rec = nn.Linear(hidden, hidden, bias=False)
@@ -81,6 +106,7 @@ class ClassifierSRN(nn.Module):
             logp = torch.full((B, self.n_classes), -float(torch.log(torch.tensor(float(self.n_classes)))))
         else:
             h, logp = state
+        x = self._standardised(x)
         ys = []
         for t in range(T):
             h = torch.tanh(self.inp(torch.cat([x[:, t], logp.exp()], dim=1)) + self.rec(h))
@@ -89,17 +115,18 @@ class ClassifierSRN(nn.Module):
         return torch.stack(ys, dim=1), (h, logp)
 
 
-class ClassifierLSTM(nn.Module):
+class ClassifierLSTM(_Standardised):
     """LSTM classifier (Fig. 6.5 bottom), no output feedback."""
 
     def __init__(self, n_in: int = 12, hidden: int = 25, n_classes: int = 4) -> None:
         super().__init__()
         self.config = {"n_in": n_in, "hidden": hidden, "n_classes": n_classes}
+        self._init_standardisation(n_in)
         self.lstm = nn.LSTM(n_in, hidden, batch_first=True)
         self.out = nn.Linear(hidden, n_classes)
 
     def forward(self, x: "torch.Tensor", state: tuple | None = None):
-        y, state = self.lstm(x, state)
+        y, state = self.lstm(self._standardised(x), state)
         return torch.log_softmax(self.out(y), dim=-1), state
 
 

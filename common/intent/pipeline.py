@@ -24,7 +24,7 @@ from .train import classifier_inputs, fit_normaliser, predictor_io, train_classi
 
 torch = require_torch()
 
-__all__ = ["TrainOptions", "train_all", "evaluate", "predictor_mse"]
+__all__ = ["TrainOptions", "train_all", "evaluate", "predictor_mse", "predictor_mse_detail"]
 
 
 @dataclass(frozen=True)
@@ -34,6 +34,7 @@ class TrainOptions:
     seed: int = 0  #: weight initialisation and batch order
     lm_epochs: int = 40  #: Levenberg-Marquardt epochs at most (early stop: 6 without improvement)
     lm_trajectories: int = 1000  #: training trajectories used by LM (its Jacobian is the cost)
+    lm_seconds: float | None = None  #: time budget of one LM run (None: early stop or lm_epochs only)
     truncate: int = 10  #: truncated BPTT window of the predictor [samples]
     classifier_epochs: int = 150
     classifier_patience: int = 40
@@ -45,17 +46,51 @@ class TrainOptions:
     augment: int = 0  #: extra classifier training trajectories, same spec, seed derived from the set's
     with_prediction: bool = True  #: feed the predictor's output to the classifiers
     networks: tuple[str, ...] = ("predictor", "predictor_pos", "srn", "lstm")  #: the others are loaded from ``out``
-    resume: bool = False  #: start the classifiers from the weights in ``out`` (warm restart)
+    resume: bool = False  #: start the networks from the weights in ``out`` (warm restart)
     augment_seed: int = 99  #: salt of the augmentation seed (a new one gives new extra trajectories)
 
 
-def predictor_mse(model: LoadedModel, data: IntentData) -> float:
-    """Validation MSE (6.2) in normalised units: mean over samples and the 6 outputs."""
+def _predictor_sq_errors(model: LoadedModel, data: IntentData) -> tuple[np.ndarray, np.ndarray]:
+    """Squared normalised errors (N, T, 6) of a predictor and the mask of samples with a target."""
     x, y, m = predictor_io(data, model.normaliser)
     with torch.no_grad():
         out, _ = model.net(torch.as_tensor(x, dtype=torch.float64))
-    err = (out.numpy() - y)[m]
-    return float(np.mean(err**2))
+    return (out.numpy() - y) ** 2, m
+
+
+def predictor_mse(model: LoadedModel, data: IntentData) -> float:
+    """Validation MSE (6.2) in normalised units: mean over samples and the 6 outputs.
+
+    This is MATLAB's ``mse`` (mean over every output element), the smaller of the two
+    readings of (6.2); :func:`predictor_mse_detail` also gives the other one.
+    """
+    e2, m = _predictor_sq_errors(model, data)
+    return float(np.mean(e2[m]))
+
+
+def predictor_mse_detail(model: LoadedModel, data: IntentData) -> dict:
+    """Where a predictor's error comes from, all in normalised units.
+
+    ``per_sample``: (6.2) read literally, mean over samples of ||xi - xi_hat||^2 (6 x the
+    per-element figure); ``direct`` / ``with_change``: per element over the reaches without
+    and with an on-the-fly goal change; ``after_first_5``: without each trajectory's first
+    5 samples (the start, where the duration and so the acceleration are still unknown);
+    ``noise_floor``: the per-element variance of the measurement noise in these units
+    (what passing the measured state through would cost, with exact dynamics).
+    """
+    e2, m = _predictor_sq_errors(model, data)
+    change = np.array([len(i.get("classes", [])) == 2 for i in data.info])
+    late = m & (np.arange(m.shape[1])[None, :] >= 5)
+    span = (model.normaliser.hi - model.normaliser.lo) / 2.0
+    sig = np.concatenate([np.full(3, data.spec.noise_pos), np.full(3, data.spec.noise_vel)])
+    return {
+        "per_element": float(np.mean(e2[m])),
+        "per_sample": float(np.mean(e2.sum(-1)[m])),
+        "direct": float(np.mean(e2[~change][m[~change]])) if (~change).any() else None,
+        "with_change": float(np.mean(e2[change][m[change]])) if change.any() else None,
+        "after_first_5": float(np.mean(e2[late])),
+        "noise_floor": float(np.mean((sig / span) ** 2)),
+    }
 
 
 def train_all(train: IntentData, val: IntentData, out: str | Path, opts: TrainOptions = TrainOptions(),
@@ -76,16 +111,28 @@ def train_all(train: IntentData, val: IntentData, out: str | Path, opts: TrainOp
     for name, use_vel, hidden in (("predictor", True, 6), ("predictor_pos", False, 12)):
         if name not in opts.networks:
             if (out / f"{name}.json").is_file():
-                preds[name] = load_model(out / name).net
+                loaded = load_model(out / name)
+                preds[name] = loaded.net
+                norm = loaded.normaliser if name == "predictor" else norm  # the classifiers' inputs match it
                 log(f"{name}: loaded from {out}")
             continue
         torch.manual_seed(opts.seed)
         net = PredictorSRN(hidden=hidden, use_velocity=use_vel)
+        before = None
+        if opts.resume and (out / f"{name}.json").is_file():
+            prev = load_model(out / name)
+            net = net.double()
+            net.load_state_dict(prev.net.state_dict())
+            norm_p, before = prev.normaliser, prev.meta.get("training")
+            log(f"{name}: resuming from {out / name}.npz (its normalisation kept)")
+        else:
+            norm_p = norm
         log(f"{name}: Levenberg-Marquardt on {len(lm_set)} trajectories")
-        res = train_predictor_lm(net, predictor_io(lm_set, norm), predictor_io(early, norm),
-                                 max_epochs=opts.lm_epochs, truncate=opts.truncate, log=log)
-        save_model(net, out / name, norm, {**common, "training": res.to_dict()})
+        res = train_predictor_lm(net, predictor_io(lm_set, norm_p), predictor_io(early, norm_p),
+                                 max_epochs=opts.lm_epochs, truncate=opts.truncate, max_seconds=opts.lm_seconds, log=log)
+        save_model(net, out / name, norm_p, {**common, "training": _rounds(before, res)})
         preds[name] = net
+        norm = norm_p if name == "predictor" else norm
         summary[name] = {"val_mse": min(res.history["val_mse"]), "epochs": res.epochs, "seconds": round(res.seconds, 1),
                          "stopped": res.stopped}
         log(f"{name}: best val MSE {summary[name]['val_mse']:.3e} after {res.epochs} epochs, {res.seconds:.0f} s")
@@ -101,12 +148,15 @@ def train_all(train: IntentData, val: IntentData, out: str | Path, opts: TrainOp
     xv = classifier_inputs(early, norm, pred)
     lt, lv = ctrain.label.astype(np.int64), early.label.astype(np.int64)
     n_classes = train.spec.n_classes
+    real = ctrain.mask
+    in_mean, in_std = xt[real].mean(axis=0), xt[real].std(axis=0)  # the classifiers' input standardisation
     for name, make, lr in (("srn", lambda: ClassifierSRN(12, opts.srn_hidden, n_classes), opts.lr_srn),
                            ("lstm", lambda: ClassifierLSTM(12, opts.lstm_hidden, n_classes), opts.lr_lstm)):
         if name not in opts.networks:
             continue
         torch.manual_seed(opts.seed)
         net = make()
+        net.standardise(in_mean, in_std)
         before = None
         if opts.resume and (out / f"{name}.json").is_file():
             old = load_model(out / name)
@@ -116,13 +166,8 @@ def train_all(train: IntentData, val: IntentData, out: str | Path, opts: TrainOp
         log(f"{name}: SGD + momentum on {len(ctrain)} trajectories, batches of 100")
         res = train_classifier(net, (xt, lt), (xv, lv), epochs=opts.classifier_epochs, lr=lr, momentum=opts.momentum,
                                patience=opts.classifier_patience, seed=opts.seed, log=log)
-        training = res.to_dict()
-        if before:  # one history over all rounds (Fig. 6.7)
-            training = {**training, "history": {k: before["history"].get(k, []) + v for k, v in training["history"].items()},
-                        "epochs": before["epochs"] + res.epochs, "seconds": round(before["seconds"] + res.seconds, 2),
-                        "best_epoch": before["epochs"] + res.best_epoch, "rounds": before.get("rounds", 1) + 1}
         save_model(net, out / name, norm, {**common, "with_prediction": opts.with_prediction,
-                                           "classifier_trajectories": len(ctrain), "training": training})
+                                           "classifier_trajectories": len(ctrain), "training": _rounds(before, res)})
         summary[name] = {"val_accuracy": res.history["val_accuracy"][res.best_epoch - 1], "epochs": res.epochs,
                          "seconds": round(res.seconds, 1), "stopped": res.stopped}
         log(f"{name}: val accuracy {summary[name]['val_accuracy']:.4f} after {res.epochs} epochs, {res.seconds:.0f} s")
@@ -132,6 +177,16 @@ def train_all(train: IntentData, val: IntentData, out: str | Path, opts: TrainOp
         summary["bayes"] = {"beta": beta}
     (out / f"training{'' if set(opts.networks) == set(TrainOptions.networks) else '_' + '_'.join(opts.networks)}.json").write_text(json.dumps(summary, indent=1))
     return summary
+
+
+def _rounds(before: dict | None, res) -> dict:
+    """A training record; after a warm restart, one history over all rounds (Fig. 6.7)."""
+    training = res.to_dict()
+    if not before:
+        return training
+    return {**training, "history": {k: before["history"].get(k, []) + v for k, v in training["history"].items()},
+            "epochs": before["epochs"] + res.epochs, "seconds": round(before["seconds"] + res.seconds, 2),
+            "best_epoch": before["epochs"] + res.best_epoch, "rounds": before.get("rounds", 1) + 1}
 
 
 def _concat(a: IntentData, b: IntentData) -> IntentData:
@@ -179,10 +234,12 @@ def evaluate(models: dict[str, LoadedModel], data: IntentData, beta: float | Non
         accuracy["bayes"] = report["bayes"]["accuracy"]
     report["accuracy"] = accuracy
     report["predictor_mse"] = {n: predictor_mse(models[n], data) for n in ("predictor", "predictor_pos") if n in models}
+    report["predictor_mse_detail"] = {n: predictor_mse_detail(models[n], data) for n in ("predictor", "predictor_pos")
+                                      if n in models}
     report["precision"] = {n: report[n]["precision"] for n in accuracy}
     report["recall"] = {n: report[n]["recall"] for n in accuracy}
     report["roc_auc"] = {n: report[n]["roc_auc"] for n in accuracy}
     report["targets"] = {"thesis_table_6_1": {"srn": [0.7535, 0.8013], "lstm": [0.9118, 0.9182]},
-                         "thesis_predictor_val_mse": 2.9e-6}
+                         "thesis_predictor_val_mse": 2.9e-6, "thesis_predictor_pos_val_mse": 1.2e-5}
     report["seconds"] = round(time.perf_counter() - t0, 2)
     return report, arrays

@@ -95,12 +95,14 @@ def train_predictor_lm(
     chunk: int = 100,
     mu0: float = 1e-3,
     mu_max: float = 1e10,
+    max_seconds: float | None = None,
     log: Callable[[str], None] | None = None,
 ) -> TrainResult:
     """Levenberg-Marquardt on the prediction error (6.2); ``net`` is left at its best weights.
 
     ``train``/``val`` are (x, y, mask) from :func:`predictor_io`. The MSE is the mean over
-    real samples and the 6 normalised outputs.
+    real samples and the 6 normalised outputs. ``max_seconds`` bounds the run (checked
+    after each epoch; the stop reason says so).
     """
     from torch.func import functional_call, jacfwd
 
@@ -170,6 +172,9 @@ def train_predictor_lm(
             break
         if fails >= max_fail:
             res.stopped = f"{max_fail} epochs without validation improvement"
+            break
+        if max_seconds is not None and time.perf_counter() - t0 > max_seconds:
+            res.stopped = f"time budget {max_seconds:.0f} s"
             break
     else:
         res.stopped = "max_epochs"
