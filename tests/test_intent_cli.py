@@ -65,9 +65,6 @@ def test_assist_end_to_end(tmp_path) -> None:
     assert main(["intent", "assist", "--set", "assist.mass=-1", "--out", str(out)]) == 2
 
 
-@pytest.mark.xfail(strict=True, reason="NOT MET: the shipped LSTM (64 hidden, 260 SGD epochs on 20000-40000 "
-                   "trajectories, 42 min on one shared core) reaches 0.89-0.90 on fresh sets (0.896 here), "
-                   "below the 0.90 target")
 def test_shipped_lstm_on_a_fresh_validation_set() -> None:
     """The shipped LSTM on a set generated with a seed not used in training: >= 0.90 (issue 14)."""
     from teleop.common.intent.data import DataSpec, generate
