@@ -3,7 +3,8 @@
 ::
 
     teleop intent data  [--seed N] [--n-direct 500 --n-change 500] --out DIR
-    teleop intent train --data DIR --out DIR [--augment N] [--seed N] [--lm-epochs N] [--epochs N]
+    teleop intent train --data DIR --out DIR [--augment N] [--seed N] [--lm-epochs N] [--lm-seconds S]
+                        [--epochs N] [--resume] [--only NET ...]
     teleop intent eval  [--models DIR] --data DIR --out DIR
     teleop intent assist [-s FILE] [--set K=V ...] [--subjects N] --out DIR
 
