@@ -18,6 +18,12 @@ haptic feedback -k_f F_e^d a *virtual* force (``f_virtual``) that enters the des
 impedance only. The hand mass M_h of the ideal master is not modelled here (a wrist
 sensor would measure it): ``master.operator.mass`` must be 0.
 
+With ``[master.assist]`` (chapter 6) the intent-based assistance force
+F_a = M_m x_a'' + D_m x_a' of :mod:`teleop.master.assist`, computed at each tick from
+x_m, x_m' and the measured F_h, is a virtual force too, added to the haptic feedback in
+the same (world-aligned, task-frame) units as F_h, so that the impedance task renders
+``M_m x_m'' + D_m x_m' + K_m x_m = F_h - k_f F_e^d + F_a``; logged on ``/master/assist``.
+
 Ports: the node publishes ``master/state`` (x_m, x_m', F_h, F_e^d) from :meth:`view`.
 Logged: ``/master/state`` (:meth:`record`), ``/arm`` (joint and Cartesian state,
 torques, sliding variable, QP statuses: :data:`~teleop.common.stations.arm.ARM_FIELDS`)
@@ -34,6 +40,7 @@ from teleop.channel.schemes.base import MasterView
 from teleop.common.errors import ConfigError
 from teleop.common.scenario.config import Scenario
 from teleop.common.stations.base import MasterStation
+from teleop.master.assist import ASSIST_FIELDS, MasterAssist
 from teleop.master.operator import make_reference
 
 __all__ = ["ArmMaster"]
@@ -45,13 +52,14 @@ class ArmMaster(MasterStation):
     Args:
         scenario: validated scenario; ``scenario.dof`` must be 3, ``[master.options]``
             holds the arm options (:class:`~teleop.common.stations.arm.ArmOptions`).
+        assist: the assistance to render (default: that of ``[master.assist]``, if any).
 
     Raises:
         ConfigError: naming the key (``scenario.dof``, ``master.substep``,
             ``master.operator.mass``, ``master.options.<key>``).
     """
 
-    def __init__(self, scenario: Scenario) -> None:
+    def __init__(self, scenario: Scenario, assist: MasterAssist | None = None) -> None:
         from teleop.common.stations.arm_view import prepare_offscreen_gl
 
         prepare_offscreen_gl(bool(scenario.master.options.get("render_dir")))
@@ -81,10 +89,18 @@ class ArmMaster(MasterStation):
         self.F_h = self.core.measure(self.grip(0.0, self.x, self.v))
         self.F_ed = np.zeros(3)
         self.x_r = self._reference(0.0)
+        #: the assistance of ``[master.assist]`` (chapter 6), or None; built last (its
+        #: worker thread starts) once everything that can refuse the scenario has
+        self.assist = assist if assist is not None else (
+            MasterAssist.from_scenario(scenario) if scenario.master.assist.active else None)
+        self.F_a = np.zeros(3)
+        if self.assist is not None:
+            self.extra_topics = {**self.extra_topics, "/master/assist": ASSIST_FIELDS}
 
     def __repr__(self) -> str:
         return (f"ArmMaster(Mm={self.Mm}, Dm={self.Dm}, Km={self.Km}, kf={self.kf}, "
-                f"grip=(K={self.Kh}, D={self.Dh}), {self.reference!r}, {self.core!r})")
+                f"grip=(K={self.Kh}, D={self.Dh}), {self.reference!r}, {self.core!r}"
+                + ("" if self.assist is None else f", {self.assist!r}") + ")")
 
     def _reference_at(self, t: float) -> list[tuple[float, float]]:
         """The operator's reference (x_r, x_r') of each axis at ``t``, kept for the
@@ -113,7 +129,9 @@ class ArmMaster(MasterStation):
 
     def step(self, t: float, dt: float, F_ed: np.ndarray) -> None:
         F_ed = np.array(F_ed, dtype=float).reshape(3)
-        self.core.step(t, self.F_h, -self.kf * F_ed)
+        if self.assist is not None:  # from the state and measured force at the tick's start
+            self.F_a = self.assist.force(round(t / dt), self.x, self.v, self.F_h)
+        self.core.step(t, self.F_h, -self.kf * F_ed + self.F_a)
         self.t = t + dt
         self.x, self.v = self.core.tcp()
         self.F_h = self.core.measure(self.grip(self.t, self.x, self.v))
@@ -125,9 +143,14 @@ class ArmMaster(MasterStation):
                 "F_fb": (self.kf * self.F_ed).tolist(), "x_ref": self.x_r.tolist()}
 
     def extra_records(self) -> list[tuple[str, Mapping[str, Any]]]:
-        """This step's ``/arm`` and ``/loop/arm`` records."""
-        return [("/arm", self.core.record), ("/loop/arm", self.core.timing)]
+        """This step's ``/arm`` and ``/loop/arm`` records (and ``/master/assist``)."""
+        out: list[tuple[str, Mapping[str, Any]]] = [("/arm", self.core.record), ("/loop/arm", self.core.timing)]
+        if self.assist is not None:
+            out.append(("/master/assist", self.assist.record(self.t, self.x)))
+        return out
 
     def close(self) -> None:
-        """Closes the viewer/renderer, if any."""
+        """Closes the viewer/renderer, if any, and the assistance's worker."""
+        if self.assist is not None:
+            self.assist.close()
         self.core.close()

@@ -16,8 +16,9 @@ from teleop.common.errors import ConfigError
 from teleop.common.intent.models_stub import FixedEstimate
 from teleop.common.runtime.scenario import load_scenario
 from teleop.common.scenario.config import read_scenario
+from teleop.master.arm import ArmMaster
 from teleop.master.assist import MasterAssist, fit_workspace
-from teleop.master.station import IdealMaster
+from teleop.master.station import IdealMaster, make_master_station
 
 ROOT = Path(__file__).resolve().parents[1]
 HANDS_ON = ROOT / "deploy" / "scenarios" / "sec6_4_assist.toml"
@@ -71,18 +72,19 @@ def _scenario(*overrides: str):
     return load_scenario(str(TELEOP), [f"master.operator.waypoints={wp}", "scenario.duration=3.0", *overrides])
 
 
-def _run(master: IdealMaster, seconds: float) -> dict[str, np.ndarray]:
-    dt = 1e-3
-    rows: dict[str, list] = {"x": [], "F_h": [], "v_a": [], "F_a": [], "alpha": [], "goal": []}
+def _run(master: IdealMaster | ArmMaster, seconds: float, dt: float = 1e-3) -> dict[str, np.ndarray]:
+    rows: dict[str, list] = {"x": [], "F_h": [], "v_a": [], "F_a": [], "alpha": [], "goal": [], "f_virtual": []}
     for k in range(round(seconds / dt)):
         master.step(k * dt, dt, np.zeros(3))
         rec = master.record()
         rows["x"].append(rec["x_m"])
         rows["F_h"].append(rec["F_h"])
-        extra = dict(master.extra_records()).get("/master/assist")
-        if extra is not None:
+        extra = dict(master.extra_records())
+        if "/master/assist" in extra:
             for key in ("v_a", "F_a", "alpha", "goal"):
-                rows[key].append(extra[key])
+                rows[key].append(extra["/master/assist"][key])
+        if "/arm" in extra:
+            rows["f_virtual"].append(extra["/arm"]["f_virtual"])
     master.close()
     return {k: np.array(v) for k, v in rows.items()}
 
@@ -114,6 +116,56 @@ def test_confident_goal_pulls_the_master_and_pulling_away_makes_it_vanish() -> N
     assert np.all(assisted["goal"][away] == 1) and np.all(assisted["alpha"][away] > 0.5)
     assert np.all(v_a[away] == 0.0) and np.all(F_a[away] == 0.0)
     assert np.linalg.norm(v_a[1100]) > 0.0  # it was not zero before
+
+
+#: the 7-DoF arm master of Sec. 4.7 (250 Hz, 0.5 ms physics, 20 % inertial model error)
+ARM = ['master.kind="arm"', "master.rate=250", "master.substep=5e-4", "master.options.model_error=0.2"]
+
+
+def test_arm_master_renders_the_assistance_in_its_impedance_task() -> None:
+    """The same assistance at the MPSMC-driven arm master: F_a enters its impedance task
+    as a virtual force in the operator's (task-frame) units, the TCP leads its unassisted
+    twin towards the confident goal and the operator pushes less along the reach."""
+    dt = 0.004
+    sure = np.array([0.02, 0.94, 0.02, 0.02])
+    sc, off = _scenario(*ARM), _scenario(*ARM, "master.assist.enabled=false")
+    g1 = np.array(sc.master.assist.goals[0]) / sc.impedance.kp
+    master = ArmMaster(sc, assist=MasterAssist.from_scenario(sc, estimator=FixedEstimate(sure)))
+    assert "/master/assist" in master.extra_topics and "/arm" in master.extra_topics
+    assisted = _run(master, 3.0, dt)
+    plain = _run(ArmMaster(off, assist=MasterAssist.from_scenario(off, estimator=FixedEstimate(sure))), 3.0, dt)
+    assert np.all(plain["F_a"] == 0.0)
+    # F_a is what the impedance task got on top of the (zero) feedback -k_f F_e^d
+    assert np.array_equal(assisted["f_virtual"], assisted["F_a"]) and np.abs(assisted["F_a"]).max() > 0.5
+    approach = slice(round(0.4 / dt), round(1.2 / dt))
+    to_goal = g1 - assisted["x"][approach]
+    assert np.mean(np.einsum("ij,ij->i", assisted["F_a"][approach], to_goal)) > 0
+    k = round(1.0 / dt)
+    assert np.linalg.norm(assisted["x"][k] - g1) < np.linalg.norm(plain["x"][k] - g1) - 0.002
+    n = g1 / np.linalg.norm(g1)
+    assert np.mean(assisted["F_h"][approach] @ n) < 0.8 * np.mean(plain["F_h"][approach] @ n)
+    away = slice(round(1.7 / dt), round(2.3 / dt))  # pulling away: it vanishes here too
+    assert np.all(assisted["F_a"][away] == 0.0)
+
+
+def test_arm_master_builds_its_assistance_from_the_scenario() -> None:
+    m = make_master_station(_scenario(*ARM, "scenario.duration=0.1"))
+    try:
+        assert isinstance(m, ArmMaster) and isinstance(m.assist, MasterAssist)
+        assert m.assist.rate_ticks == 50 and m.assist.Mm == 0.2 and m.assist.Dm == 20.0  # 250 Hz / 5 Hz; [impedance]
+    finally:
+        m.close()
+
+
+@pytest.mark.parametrize("overrides, key", [
+    (['master.kind="bogus"'], "master.assist"),  # a master that renders no assistance
+    ([*ARM, "master.assist.latency=50"], "master.assist.latency"),  # one network period at 250 Hz
+    ([*ARM, "master.assist.network_rate=3.0"], "master.assist.network_rate"),  # does not divide 250 Hz
+])
+def test_bad_arm_master_assist_is_a_config_error(overrides: list[str], key: str) -> None:
+    with pytest.raises(ConfigError) as e:
+        read_scenario(TELEOP, overrides)
+    assert e.value.key == key
 
 
 def test_lockstep_master_assist_is_reproducible_with_the_networks() -> None:

@@ -588,6 +588,10 @@ def _cross_checks(sc: Scenario) -> None:
             prev = row[0]
 
 
+#: the master kinds that render ``[master.assist]`` (teleop.master.station, teleop.master.arm)
+ASSIST_MASTERS = ("ideal", "arm")
+
+
 def _assist_checks(sc: Scenario) -> None:
     """``[master.assist]`` across tables (the goals' fit to the networks is the station's)."""
     if sc.slave.assist != AssistanceConfig():
@@ -605,8 +609,9 @@ def _assist_checks(sc: Scenario) -> None:
             raise ConfigError(f"master.assist.goals[{i}]", f"needs x, y, z [m], got {len(g)} numbers")
     if sc.scenario.dof != 3:
         raise ConfigError("master.assist", f"needs scenario.dof = 3 (the networks see 3-D motion), got {sc.scenario.dof}")
-    if sc.master.kind != "ideal":
-        raise ConfigError("master.assist", f"only the 'ideal' master renders the assistance, not {sc.master.kind!r}")
+    if sc.master.kind not in ASSIST_MASTERS:
+        raise ConfigError("master.assist", f"only the {' and '.join(repr(k) for k in ASSIST_MASTERS)} masters render "
+                                           f"the assistance, not {sc.master.kind!r}")
     ticks = sc.master.rate / a.network_rate
     if abs(ticks - round(ticks)) > 1e-9 or round(ticks) < 1:
         raise ConfigError("master.assist.network_rate",
