@@ -129,9 +129,11 @@ class ArmMaster(MasterStation):
 
     def step(self, t: float, dt: float, F_ed: np.ndarray) -> None:
         F_ed = np.array(F_ed, dtype=float).reshape(3)
+        f_virtual = -self.kf * F_ed
         if self.assist is not None:  # from the state and measured force at the tick's start
             self.F_a = self.assist.force(round(t / dt), self.x, self.v, self.F_h)
-        self.core.step(t, self.F_h, -self.kf * F_ed + self.F_a)
+            f_virtual = f_virtual + self.F_a  # (only then: -0.0 + 0.0 would change the logged bits)
+        self.core.step(t, self.F_h, f_virtual)
         self.t = t + dt
         self.x, self.v = self.core.tcp()
         self.F_h = self.core.measure(self.grip(self.t, self.x, self.v))
