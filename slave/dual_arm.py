@@ -103,6 +103,10 @@ VISION_FIELDS: dict[str, str] = {
     "vision_age_s": "number",
     "goal_seen": "boolean",
     "occluder_seen": "boolean",
+    # the robust occlusion rows' bounds in use (5.19): ρ_v [px/s] and ρ_p [px] (render
+    # mode: from its measurement model, DualArmSlave._robust_bounds)
+    "rate_bound": "number",
+    "noise_bound": "number",
 }
 #: the render mode's camera period [s] (20 Hz: every 12.5 ticks at 250 Hz, on this clock)
 FRAME_PERIOD = 0.05
@@ -132,7 +136,7 @@ def _pad8(poly: np.ndarray) -> np.ndarray:
 
 _KNOWN = {"camera_roll", "camera_base", "tool_base", "q0", "velocity_scale", "goal", "occluder", "camera", "occlusion", "t_b",
           "feature_noise", "rate_noise", "occluder_quadrant", "goal_radius", "solver", "operator",
-          "approach_slowdown", "clearance"}
+          "approach_slowdown", "clearance", "detector_error"}
 
 
 class DualArmSlave(SlaveStation):
@@ -220,6 +224,8 @@ class DualArmSlave(SlaveStation):
                            occlusion=occlusion, fov_upper=(w - 32.0, h - 24.0), clearance=clearance)
         self.quadrant = choice(o.get("occluder_quadrant", "auto"), f"{key}.occluder_quadrant",
                                ("auto", "tl", "tr", "bl", "br"))
+        #: render mode: the PnP estimate's image error bound ε [px] of the robust rows (_robust_bounds)
+        self.detector_error = number(o.get("detector_error", 4.0), f"{key}.detector_error", lo=0.0)
         self.goal_radius = number(o.get("goal_radius", 0.04), f"{key}.goal_radius", lo=0.0, lo_open=True)
         solver = o.get("solver", "piqp")
         self.operator = choice(o.get("operator", "script"), f"{key}.operator", ("script", "image"))
@@ -249,6 +255,7 @@ class DualArmSlave(SlaveStation):
         self.frame, self.frame_t = -1, 0.0
         #: the next 20 Hz frame instant's index
         self._slot = 0
+        self._gains0 = gains
         self.trackers = None
         self.worker = None
         if self.mode == "render":
@@ -394,6 +401,8 @@ class DualArmSlave(SlaveStation):
                         q=self.scene.q_ref, qd=self.qd, q_lower=self.scene.lower, q_upper=self.scene.upper,
                         q0=self.q0, v_tele=v_tele, R0_c=self.R0, p_t_ref=self.p_t_ref, p_g_ref=self.p_g_ref,
                         p_o_ref=self._o_ref(), noise_px=noise)
+        if self.trackers is not None:
+            self._robust_bounds(t)
         out = self.servo.step(self.fsm.state, x)
         self._last = out
         self.fsm.step(t, out.fsm_inputs)
@@ -416,8 +425,8 @@ class DualArmSlave(SlaveStation):
         hsv = cv2.cvtColor(sc.render(), cv2.COLOR_RGB2HSV)
         self.frame = self._slot
         self.frame_t = t
-        self._seen = tuple(tr.update(hsv, k["R_c"], k["o_c"]) for tr in self.trackers)  # type: ignore[assignment]
-        self._boxes = (self.trackers[0].vertices(), self.trackers[1].vertices())
+        seen = tuple(tr.update(hsv, k["R_c"], k["o_c"]) for tr in self.trackers)
+        self._new_measurement(t, (self.trackers[0].vertices(), self.trackers[1].vertices()), seen)  # type: ignore[arg-type]
         return self._seen
 
     def _submit_frame(self, t: float) -> None:
@@ -436,7 +445,45 @@ class DualArmSlave(SlaveStation):
             raise RuntimeError(f"dual_arm vision worker failed: {self.worker.error}")
         if m is not None and m.frame != self.frame:
             self.frame, self.frame_t = m.frame, m.t
-            self._boxes, self._seen = (m.goal, m.occluder), (m.goal_seen, m.occluder_seen)
+            self._new_measurement(m.t, (m.goal, m.occluder), (m.goal_seen, m.occluder_seen))
+
+    def _new_measurement(self, t: float, boxes: tuple[np.ndarray, np.ndarray], seen: tuple[bool, bool]) -> None:
+        """Takes a frame's measurement (render mode)."""
+        self._boxes, self._seen = boxes, seen
+
+    def _robust_bounds(self, t: float) -> None:
+        """ρ_v and ρ_p of the robust occlusion rows (5.19) in the render mode, from its
+        measurement model instead of a hand-set bound.
+
+        Between frames the controller holds the last estimate X̂_i(k) of the occluder's
+        corners fixed in the world and reprojects it with the camera's pose, so the
+        modelled feature rate is the camera's alone. With p_i the true feature, ε_k the
+        PnP estimate's image error at frame k (|ε_k| <= ε, ``detector_error`` [px]) and
+        v_i the object's own image velocity (|v_i| <= ρ_v,0, the scenario's ``rate_noise``),
+        the feature in use at the age a = t − t_k <= T (T = 50 ms, 20 Hz) is
+
+            p̂_i(t) = p_i(t) + ε_k − v_i a,
+
+        so its error has the rate −v_i between frames and the jump ε_{k+1} − ε_k at a
+        frame, spread over the period T it replaces: the unmodelled rate is bounded by
+
+            ρ_v = ρ_v,0 + ε / T,
+
+        and the position error by ρ_p = ρ_p,0 + ρ_v,0 · a(t) (the feature has moved by
+        its velocity times the held measurement's age; ρ_p,0 the scenario's
+        ``feature_noise``). ε / T bounds |ε_{k+1} − ε_k| / T because the error of
+        consecutive frames keeps its sign mostly (the same silhouette cut, the same
+        corner matching): measured against the MuJoCo scene over the moving-occluder run,
+        the in-image corner error was 2.3 px at p50, 3.9 at p90, 7.2 at most while the
+        occluder moved, and its frame-to-frame change 33 px/s at p90, 82 px/s at most,
+        against ε / T = 80 px/s at the default ε = 4 px (README, chapter 5).
+        """
+        from dataclasses import replace
+
+        g0 = self._gains0
+        age = min(max(0.0, t - self.frame_t), FRAME_PERIOD)
+        self.servo.g = replace(g0, rate_noise=g0.rate_noise + self.detector_error / FRAME_PERIOD,
+                               noise=g0.noise + g0.rate_noise * age)
 
     def close(self) -> None:
         if self.worker is not None:
@@ -472,7 +519,8 @@ class DualArmSlave(SlaveStation):
             "status": "init" if out is None else out.status,
             "frame": self.frame, "vision_age_s": 0.0 if self.trackers is None else self.t - self.frame_t,
             "goal_seen": self.trackers is None or self._seen[0],
-            "occluder_seen": self.trackers is None or self._seen[1]})]
+            "occluder_seen": self.trackers is None or self._seen[1],
+            "rate_bound": self.servo.g.rate_noise, "noise_bound": self.servo.g.noise})]
 
     def record(self) -> dict[str, Any]:
         k = self._kin

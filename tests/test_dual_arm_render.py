@@ -138,13 +138,18 @@ def test_vision_worker_measures_what_the_synchronous_frame_does():
     np.testing.assert_allclose(np.array(asyn["boxes"]), np.array(sync["boxes"]), atol=1e-9)
 
 
-def test_moving_occluder_in_render_mode_with_its_measurement_error_as_rate_noise():
-    """Fig. 5.9 measured from the images: the occluder enters cut by the image border
-    (PnP a few cm off) and is seen every 50 ms; with that error counted in the robust
-    rows' unmodelled image motion (rate_noise 150 px/s, (5.19)) it never hides the tool."""
+def test_moving_occluder_in_render_mode_with_the_derived_robust_bounds():
+    """Fig. 5.9 measured from the images, the shipped scenario as it is: the occluder enters
+    cut by the image border (PnP a few px off) and is seen every 50 ms; the render mode
+    derives the robust rows' bounds (5.19) from its measurement model (ρ_v = rate_noise
+    + detector_error / T, ρ_p = feature_noise + rate_noise · age) and it never hides the tool."""
     script = NOMINAL.replace(SCEN, "deploy/scenarios/sec5_5_moving_occluder.toml").replace(
-        "'slave.options.camera.mode=\"render\"'", "'slave.options.camera.mode=\"render\"', 'slave.options.rate_noise=150'")
-    assert "rate_noise=150" in script and "moving_occluder" in script
+        'print(json.dumps({', 'print(json.dumps({"rate": [float(vis["rate_bound"].min()), float(vis["rate_bound"].max())], '
+        '"noise": [float(vis["noise_bound"].min()), float(vis["noise_bound"].max())], ')
+    assert "rate_noise" not in script and "moving_occluder" in script
     r = _run(script)
+    # 60 px/s + 4 px / 50 ms; 2 px + 60 px/s x the age (<= 50 ms)
+    assert r["rate"] == [140.0, 140.0]
+    assert r["noise"][0] >= 2.0 and 4.0 <= r["noise"][1] <= 5.0
     assert r["occluded"] == 0 and r["fov"] == 0
     assert r["states"][:3] == ["S_S", "S_A", "S_O"] and r["states"][-1] == "S_C" and r["reached"]
