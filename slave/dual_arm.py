@@ -469,21 +469,26 @@ class DualArmSlave(SlaveStation):
 
             ρ_v = ρ_v,0 + ε / T,
 
-        and the position error by ρ_p = ρ_p,0 + ρ_v,0 · a(t) (the feature has moved by
-        its velocity times the held measurement's age; ρ_p,0 the scenario's
-        ``feature_noise``). ε / T bounds |ε_{k+1} − ε_k| / T because the error of
-        consecutive frames keeps its sign mostly (the same silhouette cut, the same
-        corner matching): measured against the MuJoCo scene over the moving-occluder run,
-        the in-image corner error was 2.3 px at p50, 3.9 at p90, 7.2 at most while the
-        occluder moved, and its frame-to-frame change 33 px/s at p90, 82 px/s at most,
-        against ε / T = 80 px/s at the default ε = 4 px (README, chapter 5).
+        and the position error by ρ_p = ρ_p,0 + ε + ρ_v,0 · a(t) (the estimate's error,
+        and the feature has moved by its velocity times the held measurement's age;
+        ρ_p,0 the scenario's ``feature_noise``, the pixel noise). The scenario's ``detector_error`` ε [px] (default 4) bounds
+        both |ε_k| and the frame-to-frame change |ε_{k+1} − ε_k| that ε / T stands for
+        (a change of 2ε would need the error to flip sign between two frames; consecutive
+        frames see the same border cut and corner matching). Measured against the MuJoCo
+        scene over the moving-occluder run (``benchmarks/pnp_error.py``; corners in front
+        and in the image): |ε_k| 2.4 px at p50, 5.2 at p90, 28.4 at most (the occluder
+        close to the camera, at rest); per-corner |ε_{k+1} − ε_k| / T 13.5 px/s at p50,
+        40 at p90, 156 at p99, 594 at most; while the occluder moves (3.2-5.2 s) 53.5 at
+        p90 and 137 at most. So ε / T = 80 px/s covers the error rate to between p90 and
+        p99, not its largest frames: a bound on the typical detector, not a worst case.
+        The QP is otherwise unchanged; ``_new_measurement`` only takes the frame.
         """
         from dataclasses import replace
 
         g0 = self._gains0
-        age = min(max(0.0, t - self.frame_t), FRAME_PERIOD)
+        age = max(0.0, t - self.frame_t)
         self.servo.g = replace(g0, rate_noise=g0.rate_noise + self.detector_error / FRAME_PERIOD,
-                               noise=g0.noise + g0.rate_noise * age)
+                               noise=g0.noise + self.detector_error + g0.rate_noise * age)
 
     def close(self) -> None:
         if self.worker is not None:

@@ -142,14 +142,14 @@ def test_moving_occluder_in_render_mode_with_the_derived_robust_bounds():
     """Fig. 5.9 measured from the images, the shipped scenario as it is: the occluder enters
     cut by the image border (PnP a few px off) and is seen every 50 ms; the render mode
     derives the robust rows' bounds (5.19) from its measurement model (ρ_v = rate_noise
-    + detector_error / T, ρ_p = feature_noise + rate_noise · age) and it never hides the tool."""
+    + detector_error / T, ρ_p = feature_noise + detector_error + rate_noise · age) and it never hides the tool."""
     script = NOMINAL.replace(SCEN, "deploy/scenarios/sec5_5_moving_occluder.toml").replace(
         'print(json.dumps({', 'print(json.dumps({"rate": [float(vis["rate_bound"].min()), float(vis["rate_bound"].max())], '
         '"noise": [float(vis["noise_bound"].min()), float(vis["noise_bound"].max())], ')
     assert "rate_noise" not in script and "moving_occluder" in script
     r = _run(script)
-    # 60 px/s + 4 px / 50 ms; 2 px + 60 px/s x the age (<= 50 ms)
+    # ρ_v: 60 px/s + 4 px / 50 ms; ρ_p: 2 px + 4 px + 60 px/s x the age (<= 52 ms in lockstep)
     assert r["rate"] == [140.0, 140.0]
-    assert r["noise"][0] >= 2.0 and 4.0 <= r["noise"][1] <= 5.0
+    assert 6.0 <= r["noise"][0] < 6.3 and 8.8 <= r["noise"][1] <= 9.2
     assert r["occluded"] == 0 and r["fov"] == 0
     assert r["states"][:3] == ["S_S", "S_A", "S_O"] and r["states"][-1] == "S_C" and r["reached"]
