@@ -30,7 +30,8 @@ optical axis: 90 = sideways, Fig. 5.11; 180 = upside down, Fig. 5.12), ``camera_
 ``occluder`` {center, size, path = [[t, x, y, z], ...] (piecewise-linear, Fig. 5.9)},
 ``camera`` {width, height, focal, noise, mode}, ``occlusion`` (bool, default true: the
 occlusion rows; false shows what they do), ``t_b`` [s], ``feature_noise`` ρ_p [px],
-``rate_noise`` ρ_v [px/s] (5.19), ``clearance`` (bool, default true in the geometric
+``rate_noise`` ρ_v [px/s] (5.19; the render mode adds its measurement model's terms, ``detector_error``
+ε [px], :meth:`DualArmSlave._robust_bounds`), ``clearance`` (bool, default true in the geometric
 mode, false in the render mode: the servo's clearance rows of the camera and the tool
 from the occluder, :mod:`~teleop.common.vision.servo`; fed the PnP estimate they
 misfire, see README), ``occluder_quadrant`` ("auto" | "tl" | "tr" | "bl" |

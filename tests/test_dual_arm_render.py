@@ -153,3 +153,19 @@ def test_moving_occluder_in_render_mode_with_the_derived_robust_bounds():
     assert 6.0 <= r["noise"][0] < 6.3 and 8.8 <= r["noise"][1] <= 9.2
     assert r["occluded"] == 0 and r["fov"] == 0
     assert r["states"][:3] == ["S_S", "S_A", "S_O"] and r["states"][-1] == "S_C" and r["reached"]
+
+
+def test_detector_error_is_validated():
+    """A negative ``detector_error`` is a ConfigError naming the key, before anything starts."""
+    r = _run('''
+import json
+from teleop.common.errors import ConfigError
+from teleop.common.runtime.scenario import load_scenario
+from teleop.slave.dual_arm import DualArmSlave
+try:
+    DualArmSlave(load_scenario("deploy/scenarios/sec5_5_moving_occluder.toml", ["slave.options.detector_error=-1"]))
+    print(json.dumps({"key": None}))
+except ConfigError as e:
+    print(json.dumps({"key": e.key}))
+''')
+    assert r["key"] == "slave.options.detector_error"
