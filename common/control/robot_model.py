@@ -73,7 +73,8 @@ def _readonly(a: np.ndarray) -> np.ndarray:
 class Kinematics:
     """Read-only snapshot of the robot state at one control tick.
 
-    Built by :meth:`RobotModel.compute`; do not construct it directly. Arrays are
+    Built by :meth:`RobotModel.compute` (through :func:`_snapshot`, which fills the slots
+    directly); do not construct it. Arrays are
     read-only views owned by the snapshot; a later ``compute()`` never changes them.
 
     Attributes:
@@ -86,27 +87,6 @@ class Kinematics:
     """
 
     __slots__ = ("M", "_frames", "_robot", "_stamp", "ee_frame", "g", "h", "q", "v")
-
-    def __init__(
-        self,
-        robot: RobotModel,
-        stamp: int,
-        q: np.ndarray,
-        v: np.ndarray,
-        M: np.ndarray,
-        h: np.ndarray,
-        g: np.ndarray,
-        frames: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]],
-    ) -> None:
-        object.__setattr__(self, "_robot", robot)
-        object.__setattr__(self, "_stamp", stamp)
-        object.__setattr__(self, "_frames", frames)
-        object.__setattr__(self, "q", _readonly(q))
-        object.__setattr__(self, "v", _readonly(v))
-        object.__setattr__(self, "M", _readonly(M))
-        object.__setattr__(self, "h", _readonly(h))
-        object.__setattr__(self, "g", _readonly(g))
-        object.__setattr__(self, "ee_frame", robot.ee_frame)
 
     def __setattr__(self, name: str, value: object) -> None:
         raise AttributeError(f"Kinematics is read-only (tried to set {name!r})")
