@@ -44,6 +44,7 @@ import sys
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from matplotlib.axes import Axes
@@ -375,32 +376,26 @@ def _plot(paths: Sequence[str | Path], out: str | Path | None = None, *, axis: i
     target.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(target, dpi=dpi)
     written = [target]
+
+    def extra(fig_x: Any, suffix: str) -> None:
+        """Writes one chapter figure beside the main one, on the same time window."""
+        if tmin is not None or tmax is not None:
+            fig_x.axes[-1].set_xlim(tmin, tmax)
+        path = target.with_name(f"{target.stem}_{suffix}{target.suffix}")
+        fig_x.savefig(path, dpi=dpi)
+        written.append(path)
+
     slave = next((log for log in logs if log.role == "slave" and has_fixtures(log)), None)
     if slave is not None:
         master = next((log for log in logs if log.role == "master"), None)
-        extra = target.with_name(f"{target.stem}_fixtures{target.suffix}")
-        fig2 = build_fixture_figure(slave, master)
-        if tmin is not None or tmax is not None:
-            fig2.axes[-1].set_xlim(tmin, tmax)
-        fig2.savefig(extra, dpi=dpi)
-        written.append(extra)
+        extra(build_fixture_figure(slave, master), "fixtures")
     vis = next((log for log in logs if log.role == "slave" and has_vision(log)), None)
     if vis is not None:
-        extra = target.with_name(f"{target.stem}_vision{target.suffix}")
-        fig3 = build_vision_figure(vis)
-        if tmin is not None or tmax is not None:
-            fig3.axes[-1].set_xlim(tmin, tmax)
-        fig3.savefig(extra, dpi=dpi)
-        written.append(extra)
+        extra(build_vision_figure(vis), "vision")
         written += write_camera_frames(vis, target.with_name(f"{target.stem}_frames"))
     assisted = next((log for log in logs if log.role == "master" and has_assist(log)), None)
     if assisted is not None:
-        extra = target.with_name(f"{target.stem}_assist{target.suffix}")
-        fig4 = build_assist_figure(assisted)
-        if tmin is not None or tmax is not None:
-            fig4.axes[-1].set_xlim(tmin, tmax)
-        fig4.savefig(extra, dpi=dpi)
-        written.append(extra)
+        extra(build_assist_figure(assisted), "assist")
     return written
 
 
