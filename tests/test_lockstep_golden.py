@@ -18,15 +18,26 @@ Runs (default scheme ``llewellyn``, so work on other schemes does not move them)
   ``benchmarks/bench_mpsmc.py`` on their MuJoCo plant (the arm stations stay on the
   closed-form path; these run the QP cascade on about a third of their ticks): the
   digest of every tick's torque, auxiliary controls and sliding variable.
+
+**One numeric platform.** Bit-for-bit equality is only defined on one set of machine
+kernels: numpy, OpenBLAS and PIQP pick their SIMD code at run time from the CPU, and an
+AVX-512 machine rounds ``exp``, BLAS products and PIQP's factorisations differently
+from an AVX2 one (the digests first recorded on an AVX-512 machine did not reproduce on
+an AVX2 AMD EPYC with the same code and libraries). Every run here therefore executes
+in a child process pinned to the x86-64-v3 kernels (AVX2 + FMA), which every such
+machine has (:data:`PIN_ENV` and :func:`_pin_piqp`); the golden file records that pin.
+A machine without them fails with a message saying so, not with a digest mismatch.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import os
 import subprocess
 import sys
 import tempfile
+import types
 from pathlib import Path
 
 import pytest
@@ -35,6 +46,16 @@ from mcap.reader import make_reader
 ROOT = Path(__file__).resolve().parent.parent
 GOLDEN = Path(__file__).resolve().parent / "data" / "lockstep_golden.json"
 ARM = str(ROOT / "deploy" / "scenarios" / "sec4_7_arm.toml")
+
+#: Run-time dispatch pinned to x86-64-v3 (AVX2 + FMA): numpy's dispatch targets above
+#: it are disabled, both OpenBLAS builds (numpy's and scipy's) use their Haswell
+#: kernels, and single-threaded BLAS keeps the summation order fixed.
+PIN_ENV = {
+    "NPY_DISABLE_CPU_FEATURES": "X86_V4 AVX512_ICL AVX512_SPR",
+    "OPENBLAS_CORETYPE": "Haswell",
+    "OPENBLAS_NUM_THREADS": "1",
+    "OMP_NUM_THREADS": "1",
+}
 
 RUNS: dict[str, tuple[str | None, list[str]]] = {
     "ideal": (None, ["scenario.duration=2.0"]),
@@ -54,6 +75,22 @@ def record_digest(path: Path) -> tuple[str, int]:
                      + len(message.data).to_bytes(4, "little") + message.data)
             n += 1
     return h.hexdigest(), n
+
+
+def _pin_piqp() -> None:
+    """Makes ``import piqp`` load its AVX2 build on any x86-64-v3 machine (its
+    ``__init__`` picks the AVX-512 build where the CPU has it): the instruction-set probe
+    it consults is answered before piqp is imported. Call before anything imports piqp."""
+    assert "piqp" not in sys.modules, "piqp was imported before the pin"
+    sys.modules["piqp.instruction_set"] = types.SimpleNamespace(avx512f=False, avx2=True)
+
+
+def platform() -> dict:
+    """What the pinned runs depend on: the pin, and the dispatch targets numpy uses."""
+    from numpy._core._multiarray_umath import __cpu_dispatch__, __cpu_features__
+
+    return {"pin": PIN_ENV, "piqp": "avx2",
+            "numpy_dispatch": [f for f in __cpu_dispatch__ if __cpu_features__.get(f)]}
 
 
 def mpsmc_digest(name: str) -> list:
@@ -115,19 +152,47 @@ def zenoh_digests(out: Path) -> dict[str, list]:
     return {role: list(record_digest(out / f"{role}.mcap")) for role in ("master", "slave")}
 
 
+def digest(name: str, out: Path) -> object:
+    """The digest of run ``name`` (``"ideal-zenoh"``, a key of :data:`RUNS` or of
+    :data:`MPSMC_RUNS`) in this process; call only under the pin (:func:`pinned`)."""
+    if name == "ideal-zenoh":
+        return zenoh_digests(out)
+    if name in RUNS:
+        return inprocess_digests(name, out)
+    return mpsmc_digest(name)
+
+
+def pinned(name: str, out: Path) -> dict:
+    """Runs :func:`digest` in a child process on the pinned platform; returns
+    ``{"platform": ..., "digest": ...}``."""
+    env = dict(os.environ, **PIN_ENV)
+    p = subprocess.run([sys.executable, __file__, "--digest", name, str(out)], capture_output=True,
+                       text=True, timeout=300, env=env, cwd=ROOT)
+    assert p.returncode == 0, p.stderr[-4000:]
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
 @pytest.fixture(scope="module")
-def golden() -> dict[str, dict[str, list]]:
+def golden() -> dict:
     return json.loads(GOLDEN.read_text())
+
+
+def _check(name: str, golden: dict, out: Path) -> None:
+    got = pinned(name, out)
+    assert got["platform"] == golden["platform"], (
+        "this machine cannot run the pinned x86-64-v3 kernels the digests were recorded on: "
+        f"{got['platform']} vs {golden['platform']}")
+    assert got["digest"] == golden["digests"]["ideal" if name == "ideal-zenoh" else name]
 
 
 @pytest.mark.parametrize("name", sorted(RUNS))
 def test_inprocess_lockstep_logs_match_golden(name: str, golden: dict, tmp_path: Path) -> None:
-    assert inprocess_digests(name, tmp_path) == golden[name]
+    _check(name, golden, tmp_path)
 
 
 @pytest.mark.parametrize("name", MPSMC_RUNS)
-def test_mpsmc_ticks_match_golden(name: str, golden: dict) -> None:
-    assert mpsmc_digest(name) == golden[name]
+def test_mpsmc_ticks_match_golden(name: str, golden: dict, tmp_path: Path) -> None:
+    _check(name, golden, tmp_path)
 
 
 def test_fast_and_background_writing_give_the_mcap_writers_bytes(tmp_path: Path) -> None:
@@ -177,17 +242,45 @@ def test_background_writer_error_reaches_the_caller(tmp_path: Path) -> None:
 
 
 def test_zenoh_lockstep_logs_match_golden(golden: dict, tmp_path: Path) -> None:
-    assert zenoh_digests(tmp_path) == golden["ideal"]
+    """Over Zenoh between two processes: the in-process run's digest."""
+    _check("ideal-zenoh", golden, tmp_path)
+
+
+def test_the_pin_reaches_piqp() -> None:
+    """Under the pin piqp runs its AVX2 build: its namespace is that build's module's
+    (``piqp/__init__`` copies the chosen module's globals, ``__name__`` included)."""
+    code = ("import sys; sys.path.insert(0, %r); import test_lockstep_golden as g; g._pin_piqp(); "
+            "import piqp; print(type(sys.modules['piqp.instruction_set']).__name__, piqp.__name__)"
+            % str(Path(__file__).parent))
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                       env=dict(os.environ, **PIN_ENV))
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.split() == ["SimpleNamespace", "piqp.piqp_python_avx2"]
+
+
+def _main(argv: list[str]) -> None:
+    """``--digest NAME OUT``: one pinned run (the tests call this); ``--record``:
+    re-record every digest on the pinned platform, only for a change meant to alter
+    results (say so in its commit)."""
+    if argv[:1] == ["--digest"]:
+        _pin_piqp()
+        res = digest(argv[1], Path(argv[2]))
+        print(json.dumps({"platform": platform(), "digest": res}))
+        return
+    if argv[:1] != ["--record"]:
+        raise SystemExit("usage: test_lockstep_golden.py --record | --digest NAME OUT")
+    digests, plat = {}, None
+    for name in [*sorted(RUNS), *MPSMC_RUNS, "ideal-zenoh"]:
+        got = pinned(name, Path(tempfile.mkdtemp()))
+        plat = plat or got["platform"]
+        assert got["platform"] == plat
+        print(name, got["digest"])
+        if name == "ideal-zenoh":
+            assert got["digest"] == digests["ideal"], "over Zenoh differs from in process"
+        else:
+            digests[name] = got["digest"]
+    GOLDEN.write_text(json.dumps({"platform": plat, "digests": digests}, indent=1) + "\n")
 
 
 if __name__ == "__main__":
-    res = {}
-    for name in sorted(RUNS):
-        res[name] = inprocess_digests(name, Path(tempfile.mkdtemp()))
-        print(name, res[name])
-    for name in MPSMC_RUNS:
-        res[name] = mpsmc_digest(name)
-        print(name, res[name])
-    z = zenoh_digests(Path(tempfile.mkdtemp()))
-    print("ideal over zenoh", z, "same as in process:", z == res["ideal"])
-    GOLDEN.write_text(json.dumps(res, indent=1) + "\n")
+    _main(sys.argv[1:])
