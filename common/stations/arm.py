@@ -35,7 +35,7 @@ Options (``[master.options]`` / ``[slave.options]``, all optional; see
 ``friction_stribeck``, ``friction_smoothing``, ``friction_estimate``,
 ``actuation_delay``, ``torque_fir``, ``predict``, ``force_noise``, ``force_sensor``,
 ``observer_gain``, ``q0``, ``orientation_impedance``, ``joint_damping``,
-``joint_weight``, ``viewer``, ``render_dir``, ``render_fps``, ``render_size``.
+``joint_weight``, ``kernel``, ``viewer``, ``render_dir``, ``render_fps``, ``render_size``.
 """
 
 from __future__ import annotations
@@ -62,6 +62,7 @@ from teleop.common.control.mpsmc import (
     StribeckFriction,
     TorqueLimit,
 )
+from teleop.common.control.mpsmc.config import KERNELS
 from teleop.common.control.robot_model import RobotModel
 from teleop.common.errors import ConfigError
 from teleop.common.scenario.config import Scenario, StationConfig
@@ -175,6 +176,10 @@ class ArmOptions:
             N m s/rad, N m/rad] (M = 1 as in Table 3.2).
         joint_damping: D of the minimal-joint-velocity task [1/s].
         joint_weight: its weight against the orientation task.
+        kernel: ``"numpy"`` (default) or ``"native"``: the MPSMC's closed-form tick in
+            one compiled call (:mod:`teleop.common.control.mpsmc.native`; equal to the
+            numpy path to rounding, not bit for bit; the joint-manifold controllers
+            ``mpsmc`` only).
         viewer: open MuJoCo's passive viewer when a display exists.
         render_dir: write PNG frames of the arm there (offscreen; "" for none).
         render_fps: frame rate of ``render_dir`` [1/s].
@@ -202,6 +207,7 @@ class ArmOptions:
     orientation_impedance: tuple[float, float, float] = (1.0, 20.0, 100.0)
     joint_damping: float = 10.0
     joint_weight: float = 0.01
+    kernel: str = "numpy"
     viewer: bool = False
     render_dir: str = ""
     render_fps: float = 25.0
@@ -234,6 +240,8 @@ class ArmOptions:
                 kw[name] = _vec(g(name), k(name), 7, lo=0.0)
         if "smc_law" in table:
             kw["smc_law"] = choice(g("smc_law"), k("smc_law"), ("unit_vector", "elementwise"))
+        if "kernel" in table:
+            kw["kernel"] = choice(g("kernel"), k("kernel"), KERNELS)
         if "friction_smoothing" in table:
             kw["friction_smoothing"] = number(g("friction_smoothing"), k("friction_smoothing"), lo=0.0)
         if "friction_estimate" in table:
@@ -592,7 +600,8 @@ class ArmCore:
 
         # the controller: estimated model only (Secs. 4.2-4.3)
         d = o.prediction_steps
-        cfg = MPSMCConfig(dt=dt, k1=o.k1, k2=o.k2, smc_law=o.smc_law, delay_steps=d, predict_delay=d > 0)
+        cfg = MPSMCConfig(dt=dt, k1=o.k1, k2=o.k2, smc_law=o.smc_law, delay_steps=d, predict_delay=d > 0,
+                          kernel=o.kernel)
         variant = CONTROLLERS[o.controller]
         if variant is not None:
             cfg = cfg.with_variant(variant)
@@ -606,7 +615,12 @@ class ArmCore:
         limits = [TorqueLimit(-est.effort, est.effort, 7), JointPositionLimit(est.lower, est.upper, horizon=0.2)]
         fest = self.friction.scaled(o.friction_estimate, smoothing=max(o.friction_smoothing, 0.05)) \
             if o.friction_estimate > 0 else None
-        self.ctrl = MPSMC(est, cfg, [self.task, [self.orientation, self.joints]], limits, friction=fest)
+        try:
+            self.ctrl = MPSMC(est, cfg, [self.task, [self.orientation, self.joints]], limits, friction=fest)
+        except ConfigError as exc:
+            if exc.key != "kernel":
+                raise
+            raise ConfigError(f"{role}.options.kernel", str(exc)[len(exc.key) + 2:]) from exc
         self.task.set_reference(self.p0)
         self._ref = (np.zeros(3), np.zeros(3), np.zeros(3))
         self.rng = np.random.default_rng(seed + 8)

@@ -17,6 +17,7 @@ from teleop.common.errors import ConfigError
 __all__ = ["VARIANTS", "MPSMCConfig"]
 
 MANIFOLDS = ("joint", "task")
+KERNELS = ("numpy", "native")
 SMC_LAWS = ("unit_vector", "elementwise")
 
 
@@ -78,6 +79,11 @@ class MPSMCConfig:
             lower-priority task (e.g. the conflicting Task 2 of Sec. 3.7 when links 1-2
             align) its undamped least-squares solution grows as 1/σ_min; the damping
             bounds it by ~1/(2λ) and leaves the impedance level exact.
+        kernel: ``"numpy"`` (default; the reference path, bit-for-bit the lockstep
+            golden results) or ``"native"``: the closed-form tick fused in one compiled
+            call (:mod:`~teleop.common.control.mpsmc.native`), equal to the numpy path to
+            rounding (not bit-for-bit). Joint manifold only; the QP cascade, when a
+            limit row fails, stays numpy's.
     """
 
     dt: float = 0.004
@@ -100,6 +106,7 @@ class MPSMCConfig:
     pinv_rcond: float = 1e-6
     lower_task_damping: float = 0.1
     closed_form_fast_path: bool = True
+    kernel: str = "numpy"
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -110,6 +117,8 @@ class MPSMCConfig:
             raise ConfigError("dt", f"must be finite and > 0 [s], got {self.dt!r}")
         if self.manifold not in MANIFOLDS:
             raise ConfigError("manifold", f"unknown manifold {self.manifold!r}; known: {MANIFOLDS}")
+        if self.kernel not in KERNELS:
+            raise ConfigError("kernel", f"unknown kernel {self.kernel!r}; known: {KERNELS}")
         if self.smc_law not in SMC_LAWS:
             raise ConfigError("smc_law", f"unknown law {self.smc_law!r}; known: {SMC_LAWS}")
         if self.manifold == "joint":

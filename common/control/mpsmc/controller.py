@@ -203,6 +203,11 @@ class MPSMC:
         self._delta_prev = np.zeros(nv)
         self._last_status = "ok"
         self.status_counts: dict[str, int] = {s: 0 for s in STATUSES}
+        self._native = None
+        if config.kernel == "native":  # fail here, not at the first tick
+            from teleop.common.control.mpsmc.native import NativeKernel
+
+            self._native = NativeKernel(self)
 
     # ------------------------------------------------------------------ state
     def reset(self, q: np.ndarray, v: np.ndarray, t: float = 0.0) -> None:
@@ -292,6 +297,18 @@ class MPSMC:
             qe, ve, v_sigma = q, v, v
             t_eval = self._t
         kin = self.model.compute(qe, ve)
+        if cfg.kernel == "native" and cfg.closed_form_fast_path:
+            out = self._native_tick(q, v, ve, v_sigma, t_eval, kin, f_meas, t_start)
+            if out is not None:
+                return out
+        return self._tick(q, v, ve, v_sigma, t_eval, kin, f_meas, t_start)
+
+    def _tick(
+        self, q: np.ndarray, v: np.ndarray, ve: np.ndarray, v_sigma: np.ndarray, t_eval: float, kin,
+        f_meas: np.ndarray, t_start: float,
+    ) -> ControlOutput:
+        """Steps 1 (task terms) to 4 of :meth:`step` on the numpy path, from the snapshot."""
+        cfg = self.config
         terms: list[list[TaskTerms]] = [[task.terms(kin, t_eval) for task in g] for g in self.levels]
         flat = [tt for g in terms for tt in g]
         if not self._sigma0:
@@ -373,6 +390,20 @@ class MPSMC:
             },
             message=message,
         )
+
+    def _native_tick(
+        self, q: np.ndarray, v: np.ndarray, ve: np.ndarray, v_sigma: np.ndarray, t_eval: float, kin,
+        f_meas: np.ndarray, t_start: float,
+    ) -> ControlOutput | None:
+        """The closed-form tick in one compiled call (``kernel = "native"``); None when the
+        closed form is not finite or fails a limit row (then :meth:`_tick` runs the QP
+        cascade from the same snapshot; the kernel has changed no state)."""
+        nat = self._native
+        if nat is None or nat.config is not self.config or nat.limits is not self.limits:
+            from teleop.common.control.mpsmc.native import NativeKernel
+
+            nat = self._native = NativeKernel(self)
+        return nat.tick(self, q, v, ve, v_sigma, t_eval, kin, f_meas, t_start)
 
     # ---------------------------------------------------------------- helpers
     def _task_manifold(self, terms: list[list[TaskTerms]], delta: np.ndarray) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:

@@ -1,0 +1,574 @@
+/*
+ * Opt-in compiled per-tick kernel of the MPSMC closed-form path (MPSMCConfig.kernel = "native").
+ *
+ * One call fuses what MPSMC.step does in numpy after the pinocchio snapshot, for the
+ * joint manifold (the stations' controller):
+ *
+ *   task terms (tasks.py)        A_i = M_i J_i,
+ *                                b_i = M_i (xdd_r - Jdot_i qdot) - D_i e_dot - K_i e + F_i,
+ *                                sigma0_i = M_i e_dot + D_i e                       (3.59), (3.79)
+ *   sliding variable             Sigma_q = qdot - qdot_0                            (3.46)/(4.3)
+ *   super-twisting               v_smc = -k1 sqrt|S| u(S) - k2 int u(S),
+ *                                u(s) = s / (|s| + eps)                             (3.55)/(4.4), (3.80)
+ *   friction estimate            tau_f = b qdot + (tau_c + (tau_s - tau_c) e^{-alpha|qdot|}) sgn(qdot)  (3.78)
+ *   inverse-dynamics bias        n_hat + tau_f - J_0^T F_meas                       (3.2)
+ *   closed-form hierarchy        v <- v + (A P)^+_eps (b - A v), P <- P - (A P)^+ (A P)  (3.64)/(2.1)
+ *                                (one LAPACK dgesdd per level, the routine scipy's wrapper
+ *                                calls on the numpy path, with the same workspace size)
+ *   limit rows on v              torque (3.65b) with the sliding share (3.68), joint range (3.65c)
+ *   torque                       tau = B (v_0 + v_smc) + bias, clipped              (3.2)
+ *
+ * and, only when every limit row holds (the closed form then is the cascade's optimum,
+ * Sec. 3.6.1), commits the controller state: q_dot_0 += T_s v_0, int u += T_s u,
+ * int I_i += T_s I_i(v_0). Otherwise nothing is changed and the caller runs the numpy
+ * tick (QP cascade) from the same snapshot. Rigid-body terms (B, n, J, Jdot qdot) are
+ * pinocchio's, computed by the caller; LAPACK comes from scipy.linalg.cython_lapack
+ * (no link-time dependency). The layout of the parameters and of the per-tick
+ * arguments is packed by native.py, which is the only caller.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <math.h>
+#include <string.h>
+
+typedef void (*dgesdd_t)(char *, int *, int *, double *, int *, double *, double *, int *, double *, int *,
+                         double *, int *, int *, int *);
+static dgesdd_t dgesdd_ = NULL;
+
+#define MAXNV 12
+#define MAXM 12
+#define MAXT 6
+#define MAXL 4
+#define MAXLIM 4
+#define MAXR (MAXT * MAXM + MAXNV)
+
+enum { K_POSITION = 0, K_ORIENTATION = 1, K_JOINT = 2 };
+enum { L_TORQUE = 0, L_JOINT = 1 };
+
+typedef struct {
+    int kind, m, level;
+    int idx[MAXM];
+    double weight, sqrtw;
+    double Mi[MAXM * MAXM], Di[MAXM * MAXM], Ki[MAXM * MAXM];
+} Task;
+
+typedef struct {
+    int kind, share;
+    double lo[MAXNV], hi[MAXNV], horizon;
+} Limit;
+
+typedef struct {
+    PyObject_HEAD
+    int nv, ntask, nlevel, sliding, law, clip, has_fric, nlim;
+    int level_first[MAXL + 1];
+    Task task[MAXT];
+    Limit lim[MAXLIM];
+    double reg, dt, ueps, lam;
+    double k1[MAXNV], k2[MAXNV], tau_lo[MAXNV], tau_hi[MAXNV];
+    double fb[MAXNV], fc[MAXNV], fdrop[MAXNV], fnalpha[MAXNV], fsmooth;
+    int nargs, out_len;
+    /* workspace */
+    double A[MAXT][MAXM * MAXNV], b[MAXT][MAXM], e[MAXT][MAXM], s0[MAXT][MAXM];
+    double Ab[MAXR * MAXNV], bb[MAXR], AP[MAXR * MAXNV], AF[MAXR * MAXNV];
+    double U[MAXR * MAXNV], S[MAXNV], VT[MAXNV * MAXNV], P[MAXNV * MAXNV];
+    double ucm[MAXR * MAXNV], vtcm[MAXNV * MAXNV];
+    double work[4 * MAXNV * MAXNV + MAXR + 9 * MAXNV + 64];
+    int iwork[8 * MAXNV];
+} Kernel;
+
+/* ------------------------------------------------------------------ buffers */
+typedef struct {
+    Py_buffer view[64];
+    int n;
+} Bufs;
+
+static void release(Bufs *B) {
+    for (int i = 0; i < B->n; i++) PyBuffer_Release(&B->view[i]);
+    B->n = 0;
+}
+
+/* a C-contiguous float64 buffer of exactly `len` items */
+static double *get(Bufs *B, PyObject *o, Py_ssize_t len, int writable, const char *what) {
+    Py_buffer *v = &B->view[B->n];
+    if (PyObject_GetBuffer(o, v, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0)) < 0) return NULL;
+    B->n++;
+    if (v->itemsize != 8 || !v->format || strcmp(v->format, "d") != 0 || v->len != len * 8) {
+        PyErr_Format(PyExc_ValueError, "native kernel: %s must be float64 with %zd items", what, len);
+        return NULL;
+    }
+    return (double *)v->buf;
+}
+
+/* ------------------------------------------------------------------ helpers */
+/* y = X @ x, X (r x c) row-major */
+static void matvec(const double *X, const double *x, double *y, int r, int c) {
+    for (int i = 0; i < r; i++) {
+        double s = 0.0;
+        for (int k = 0; k < c; k++) s += X[i * c + k] * x[k];
+        y[i] = s;
+    }
+}
+
+/* SVD of the row-major (r x c) X: X = U diag(S) VT, thin, U (r x k), VT (k x c), k = min(r, c),
+ * all row-major on return. LAPACK dgesdd with jobz 'S' on the column-major copy of X and the
+ * workspace size scipy's f2py wrapper uses (4 k^2 + max(r, c) + 9 k). Returns LAPACK's info. */
+static int svd(Kernel *K, const double *X, int r, int c, double *U, double *S, double *VT) {
+    int k = r < c ? r : c;
+    double *a = K->AF, *u = K->ucm, *vt = K->vtcm;
+    for (int i = 0; i < r; i++)
+        for (int j = 0; j < c; j++) a[j * r + i] = X[i * c + j];
+    int lwork = 4 * k * k + (r > c ? r : c) + 9 * k, info = 0, m_ = r, n_ = c, lda = r, ldu = r, ldvt = k;
+    char jobz = 'S';
+    dgesdd_(&jobz, &m_, &n_, a, &lda, S, u, &ldu, vt, &ldvt, K->work, &lwork, K->iwork, &info);
+    if (info != 0) return info;
+    for (int i = 0; i < r; i++)
+        for (int j = 0; j < k; j++) U[i * k + j] = u[j * r + i];
+    for (int i = 0; i < k; i++)
+        for (int j = 0; j < c; j++) VT[i * c + j] = vt[j * k + i];
+    return 0;
+}
+
+/* ------------------------------------------------------------------- object */
+static void Kernel_dealloc(Kernel *self) { Py_TYPE(self)->tp_free((PyObject *)self); }
+
+#define NEED(cond, msg)                                        \
+    do {                                                       \
+        if (!(cond)) {                                         \
+            PyErr_SetString(PyExc_ValueError, "native kernel: " msg); \
+            goto fail;                                         \
+        }                                                      \
+    } while (0)
+
+/* Kernel(ip: int32 buffer, dp: float64 buffer); the layout is native.py's _pack(). */
+static int Kernel_init(Kernel *self, PyObject *args, PyObject *kw) {
+    PyObject *io, *dobj;
+    Py_buffer ib = {0}, db = {0};
+    if (!PyArg_ParseTuple(args, "OO", &io, &dobj)) return -1;
+    if (PyObject_GetBuffer(io, &ib, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) return -1;
+    if (PyObject_GetBuffer(dobj, &db, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) {
+        PyBuffer_Release(&ib);
+        return -1;
+    }
+    const int *ip = (const int *)ib.buf;
+    const double *dp = (const double *)db.buf;
+    Py_ssize_t ni = ib.len / 4, nd = db.len / 8, ii = 0, di = 0;
+    int short_ = 0; /* a read past the end gives 0 and is reported at the end */
+#define I() (ii < ni ? ip[ii++] : (short_ = 1, 0))
+#define D() (di < nd ? dp[di++] : (short_ = 1, 0.0))
+    NEED(ib.itemsize == 4 && db.itemsize == 8, "parameters must be int32 and float64");
+    int nv = self->nv = I();
+    NEED(nv >= 1 && nv <= MAXNV, "nv out of range");
+    self->ntask = I();
+    self->nlevel = I();
+    NEED(self->ntask >= 1 && self->ntask <= MAXT && self->nlevel >= 1 && self->nlevel <= MAXL, "too many tasks/levels");
+    self->sliding = I();
+    self->law = I();
+    self->clip = I();
+    self->has_fric = I();
+    self->nlim = I();
+    NEED(self->nlim >= 0 && self->nlim <= MAXLIM, "too many limits");
+    self->reg = D();
+    self->dt = D();
+    self->ueps = D();
+    self->lam = D();
+    for (int j = 0; j < nv; j++) self->k1[j] = D();
+    for (int j = 0; j < nv; j++) self->k2[j] = D();
+    for (int j = 0; j < nv; j++) self->tau_lo[j] = D();
+    for (int j = 0; j < nv; j++) self->tau_hi[j] = D();
+    if (self->has_fric) {
+        self->fsmooth = D();
+        for (int j = 0; j < nv; j++) self->fb[j] = D();
+        for (int j = 0; j < nv; j++) self->fc[j] = D();
+        for (int j = 0; j < nv; j++) self->fdrop[j] = D();
+        for (int j = 0; j < nv; j++) self->fnalpha[j] = D();
+    }
+    int prev_level = -1, out_len = 5 * nv, nargs = 9;
+    for (int t = 0; t < self->ntask; t++) {
+        Task *T = &self->task[t];
+        T->kind = I();
+        T->m = I();
+        T->level = I();
+        NEED(T->kind >= 0 && T->kind <= 2 && T->m >= 1 && T->m <= MAXM, "bad task");
+        NEED(T->level == prev_level || T->level == prev_level + 1, "tasks must be ordered by level");
+        if (T->level != prev_level) self->level_first[T->level] = t;
+        prev_level = T->level;
+        for (int i = 0; i < T->m; i++) {
+            T->idx[i] = I();
+            NEED(T->idx[i] >= 0 && T->idx[i] < (T->kind == K_JOINT ? nv : 3), "bad task index");
+        }
+        T->weight = D();
+        T->sqrtw = sqrt(T->weight);
+        int mm = T->m * T->m;
+        for (int i = 0; i < mm; i++) T->Mi[i] = D();
+        for (int i = 0; i < mm; i++) T->Di[i] = D();
+        for (int i = 0; i < mm; i++) T->Ki[i] = D();
+        out_len += 3 * T->m;
+        nargs += 1 + (T->kind == K_JOINT ? 4 : T->kind == K_POSITION ? 8 : 7);
+    }
+    NEED(prev_level == self->nlevel - 1, "level count does not match the tasks");
+    self->level_first[self->nlevel] = self->ntask;
+    int rows = 0;
+    for (int l = 0; l < self->nlevel; l++) {
+        int r = 0;
+        for (int t = self->level_first[l]; t < self->level_first[l + 1]; t++) r += self->task[t].m;
+        if (l > 0 && self->lam > 0) r += nv;
+        if (r > rows) rows = r;
+    }
+    NEED(rows <= MAXR, "too many rows in a level");
+    for (int k = 0; k < self->nlim; k++) {
+        Limit *L = &self->lim[k];
+        L->kind = I();
+        L->share = I();
+        L->horizon = D();
+        for (int j = 0; j < nv; j++) L->lo[j] = D();
+        for (int j = 0; j < nv; j++) L->hi[j] = D();
+    }
+    NEED(!short_ && ii == ni && di == nd, "parameters do not match their layout");
+    self->nargs = nargs;
+    self->out_len = out_len;
+    PyBuffer_Release(&ib);
+    PyBuffer_Release(&db);
+    return 0;
+fail:
+    PyBuffer_Release(&ib);
+    PyBuffer_Release(&db);
+    return -1;
+#undef I
+#undef D
+}
+
+/*
+ * step(M, h, qe, ve, v_sigma, f_meas, qdot0, int_u, out, <per task: res_int, inputs...>) -> int
+ *
+ * inputs of a position task:    p (3), J (6 nv), Jdot_qdot (6), J v (6), x_r, xd_r, xdd_r, F (m each)
+ * inputs of an orientation task: log3(R R_r^T) (3), J, Jdot_qdot, J v, omega_r (3), omega_dot_r (3), F (m)
+ * inputs of a joint task:        q_r, qd_r, qdd_r, F (m each)
+ *
+ * out: tau, tau_requested, v_0, v_smc, Sigma_q (nv each), then per task I_i(v_0), e_i, sigma0_i.
+ * Returns 0 (state committed), 3 (state committed, torque clipped), 1 (closed form not
+ * finite) or 2 (a limit row fails); on 1 and 2 no state was changed.
+ */
+static PyObject *Kernel_step(Kernel *self, PyObject *const *args, Py_ssize_t nargs) {
+    const int nv = self->nv;
+    const int want = self->nargs;
+    if (nargs != want) {
+        PyErr_Format(PyExc_TypeError, "native kernel step: expected %d arguments, got %zd", want, nargs);
+        return NULL;
+    }
+    Bufs B;
+    B.n = 0;
+    int code = 0, a = 0;
+    const Task *T0 = &self->task[0];
+    double *M = get(&B, args[a++], nv * nv, 0, "M"), *h, *qe, *ve, *vs, *fm, *q0d, *iu, *out;
+    if (!M) goto fail;
+    if (!(h = get(&B, args[a++], nv, 0, "h"))) goto fail;
+    if (!(qe = get(&B, args[a++], nv, 0, "q"))) goto fail;
+    if (!(ve = get(&B, args[a++], nv, 0, "v"))) goto fail;
+    if (!(vs = get(&B, args[a++], nv, 0, "v_sigma"))) goto fail;
+    if (!(fm = get(&B, args[a++], T0->m, 0, "f_meas"))) goto fail;
+    if (!(q0d = get(&B, args[a++], nv, 1, "qdot_0"))) goto fail;
+    if (!(iu = get(&B, args[a++], nv, 1, "integral"))) goto fail;
+    if (!(out = get(&B, args[a++], self->out_len, 1, "out"))) goto fail;
+    double *tau = out, *tau_req = out + nv, *v0 = out + 2 * nv, *vsmc = out + 3 * nv, *s = out + 4 * nv;
+    double *res_int[MAXT], *res_out[MAXT], *e_out[MAXT], *s0_out[MAXT];
+    double J0[MAXM * MAXNV];
+    {
+        double *o = out + 5 * nv;
+        for (int t = 0; t < self->ntask; t++) {
+            int m = self->task[t].m;
+            res_out[t] = o;
+            e_out[t] = o + m;
+            s0_out[t] = o + 2 * m;
+            o += 3 * m;
+        }
+    }
+
+    /* ---- task terms (tasks.py: Task.terms) */
+    for (int t = 0; t < self->ntask; t++) {
+        const Task *T = &self->task[t];
+        const int m = T->m;
+        double e[MAXM], ed[MAXM], acc[MAXM], Jt[MAXM * MAXNV];
+        const double *F;
+        if (!(res_int[t] = get(&B, args[a++], m, 1, "residual integral"))) goto fail;
+        if (T->kind == K_JOINT) {
+            double *qr, *qdr, *qddr;
+            if (!(qr = get(&B, args[a++], m, 0, "q_r")) || !(qdr = get(&B, args[a++], m, 0, "qd_r")) ||
+                !(qddr = get(&B, args[a++], m, 0, "qdd_r")) || !(F = get(&B, args[a++], m, 0, "force")))
+                goto fail;
+            memset(Jt, 0, sizeof(double) * m * nv);
+            for (int i = 0; i < m; i++) {
+                int j = T->idx[i];
+                e[i] = qe[j] - qr[i];
+                ed[i] = ve[j] - qdr[i];
+                Jt[i * nv + j] = 1.0;
+                acc[i] = qddr[i] - 0.0; /* drift J_dot qdot = 0 */
+            }
+        } else {
+            double *x3, *J6, *a6, *w6, *r1, *r2;
+            const double *r0 = NULL;
+            const int pos = T->kind == K_POSITION;
+            if (!(x3 = get(&B, args[a++], 3, 0, pos ? "p" : "log3")) || !(J6 = get(&B, args[a++], 6 * nv, 0, "J")) ||
+                !(a6 = get(&B, args[a++], 6, 0, "Jdot_qdot")) || !(w6 = get(&B, args[a++], 6, 0, "J v")))
+                goto fail;
+            if (pos && !(r0 = get(&B, args[a++], m, 0, "x_r"))) goto fail;
+            if (!(r1 = get(&B, args[a++], pos ? m : 3, 0, "xd_r")) || !(r2 = get(&B, args[a++], pos ? m : 3, 0, "xdd_r")) ||
+                !(F = get(&B, args[a++], m, 0, "force")))
+                goto fail;
+            for (int i = 0; i < m; i++) {
+                int r = T->idx[i], row = pos ? r : 3 + r;
+                e[i] = pos ? x3[r] - r0[i] : x3[r];
+                ed[i] = w6[row] - (pos ? r1[i] : r1[r]);
+                memcpy(Jt + i * nv, J6 + row * nv, sizeof(double) * nv);
+                acc[i] = (pos ? r2[i] : r2[r]) - a6[row];
+            }
+        }
+        if (t == 0) memcpy(J0, Jt, sizeof(double) * m * nv);
+        double *A = self->A[t], *b = self->b[t];
+        for (int i = 0; i < m; i++) {
+            for (int c = 0; c < nv; c++) {
+                double sum = 0.0;
+                for (int k = 0; k < m; k++) sum += T->Mi[i * m + k] * Jt[k * nv + c];
+                A[i * nv + c] = sum;
+            }
+            double ma = 0.0, de = 0.0, ke = 0.0, me = 0.0, dd = 0.0;
+            for (int k = 0; k < m; k++) {
+                ma += T->Mi[i * m + k] * acc[k];
+                de += T->Di[i * m + k] * ed[k];
+                ke += T->Ki[i * m + k] * e[k];
+                me += T->Mi[i * m + k] * ed[k];
+                dd += T->Di[i * m + k] * e[k];
+            }
+            b[i] = ma - de - ke + F[i];
+            s0_out[t][i] = me + dd;
+            e_out[t][i] = e[i];
+        }
+    }
+
+    /* ---- sliding variable (3.46) and super-twisting (3.55)/(4.4) with (3.80) */
+    double u[MAXNV];
+    if (!self->sliding) {
+        for (int j = 0; j < nv; j++) s[j] = vsmc[j] = u[j] = 0.0;
+    } else if (self->law == 0) {
+        double ss = 0.0;
+        for (int j = 0; j < nv; j++) {
+            s[j] = vs[j] - q0d[j];
+            ss += s[j] * s[j];
+        }
+        double nrm = sqrt(ss), sq = sqrt(nrm);
+        for (int j = 0; j < nv; j++) {
+            u[j] = s[j] / (nrm + self->ueps);
+            vsmc[j] = -self->k1[j] * (sq * u[j]) - self->k2[j] * iu[j];
+        }
+    } else {
+        for (int j = 0; j < nv; j++) {
+            s[j] = vs[j] - q0d[j];
+            u[j] = s[j] / (fabs(s[j]) + self->ueps);
+            vsmc[j] = -self->k1[j] * (sqrt(fabs(s[j])) * u[j]) - self->k2[j] * iu[j];
+        }
+    }
+
+    /* ---- bias n_hat + tau_f(qdot) - J_0^T F_meas (3.2), (3.78) */
+    double bias[MAXNV], tsmc[MAXNV];
+    for (int j = 0; j < nv; j++) {
+        double bj = h[j];
+        if (self->has_fric) {
+            double qd = ve[j];
+            double sg = self->fsmooth > 0 ? tanh(qd / self->fsmooth) : (qd > 0) - (qd < 0);
+            bj = bj + (self->fb[j] * qd + (self->fc[j] + self->fdrop[j] * exp(self->fnalpha[j] * fabs(qd))) * sg);
+        }
+        double jf = 0.0;
+        for (int i = 0; i < T0->m; i++) jf += J0[i * nv + j] * fm[i];
+        bias[j] = bj - jf;
+    }
+    matvec(M, vsmc, tsmc, nv, nv);
+
+    /* ---- closed-form hierarchy (3.64): controller.py MPSMC._closed_form */
+    {
+        int have_v = 0, have_P = 0;
+        const double eps = self->reg;
+        for (int j = 0; j < nv; j++) v0[j] = 0.0;
+        for (int l = 0; l < self->nlevel; l++) {
+            int R = 0;
+            for (int t = self->level_first[l]; t < self->level_first[l + 1]; t++) {
+                const Task *T = &self->task[t];
+                const double w = T->weight == 1.0 ? 1.0 : T->sqrtw;
+                for (int i = 0; i < T->m; i++, R++) {
+                    for (int c = 0; c < nv; c++) self->Ab[R * nv + c] = T->weight == 1.0 ? self->A[t][i * nv + c] : w * self->A[t][i * nv + c];
+                    self->bb[R] = T->weight == 1.0 ? self->b[t][i] : w * self->b[t][i];
+                }
+            }
+            if (l > 0 && self->lam > 0) {
+                for (int i = 0; i < nv; i++, R++) {
+                    for (int c = 0; c < nv; c++) self->Ab[R * nv + c] = i == c ? self->lam : 0.0;
+                    self->bb[R] = 0.0;
+                }
+            }
+            const double *AP = self->Ab;
+            if (have_P) {
+                for (int i = 0; i < R; i++)
+                    for (int c = 0; c < nv; c++) {
+                        double sum = 0.0;
+                        for (int k = 0; k < nv; k++) sum += self->Ab[i * nv + k] * self->P[k * nv + c];
+                        self->AP[i * nv + c] = sum;
+                    }
+                AP = self->AP;
+            }
+            int k = R < nv ? R : nv, finite = 1;
+            for (int i = 0; i < R * nv; i++) finite &= isfinite(AP[i]);
+            if (!finite) {
+                code = 1;
+                goto done;
+            }
+            if (svd(self, AP, R, nv, self->U, self->S, self->VT) != 0) {
+                code = 1;
+                goto done;
+            }
+            const double *S = self->S;
+            int r = k;
+            if (!(k && S[k - 1] > 1e-9 * S[0])) { /* numerical rank only */
+                r = 0;
+                if (k && S[0] > 0)
+                    for (int i = 0; i < k; i++) r += S[i] > 1e-9 * S[0];
+            }
+            double res[MAXR], g[MAXNV];
+            for (int i = 0; i < R; i++) {
+                double av = 0.0;
+                if (have_v)
+                    for (int c = 0; c < nv; c++) av += self->Ab[i * nv + c] * v0[c];
+                res[i] = have_v ? self->bb[i] - av : self->bb[i];
+            }
+            for (int i = 0; i < r; i++) {
+                double ut = 0.0;
+                for (int q = 0; q < R; q++) ut += self->U[q * k + i] * res[q];
+                g[i] = (S[i] / (S[i] * S[i] + eps)) * ut;
+            }
+            for (int c = 0; c < nv; c++) {
+                double dv = 0.0;
+                for (int i = 0; i < r; i++) dv += self->VT[i * nv + c] * g[i];
+                v0[c] = have_v ? v0[c] + dv : dv;
+            }
+            have_v = 1;
+            if (l < self->nlevel - 1) {
+                for (int i = 0; i < nv; i++)
+                    for (int c = 0; c < nv; c++) {
+                        double vv = 0.0;
+                        for (int q = 0; q < r; q++) vv += self->VT[q * nv + i] * self->VT[q * nv + c];
+                        self->P[i * nv + c] = (have_P ? self->P[i * nv + c] : (i == c ? 1.0 : 0.0)) - vv;
+                    }
+                have_P = 1;
+            }
+        }
+        double sum = 0.0;
+        for (int j = 0; j < nv; j++) sum += v0[j];
+        if (!isfinite(sum)) {
+            code = 1;
+            goto done;
+        }
+    }
+
+    /* ---- limit rows on the closed-form v_0 (limits.py: _satisfied) */
+    {
+        double Bv[MAXNV];
+        matvec(M, v0, Bv, nv, nv);
+        for (int k = 0; k < self->nlim && code == 0; k++) {
+            const Limit *L = &self->lim[k];
+            for (int j = 0; j < nv; j++) {
+                int ok;
+                if (L->kind == L_TORQUE) {
+                    double shift = L->share ? bias[j] + tsmc[j] : bias[j];
+                    ok = (Bv[j] <= L->hi[j] - shift) && (-Bv[j] <= -(L->lo[j] - shift));
+                } else {
+                    double c = 4.0 / (L->horizon * L->horizon), pred = qe[j] + L->horizon * ve[j];
+                    ok = (v0[j] <= c * (L->hi[j] - pred)) && (-v0[j] <= -(c * (L->lo[j] - pred)));
+                }
+                if (!ok) {
+                    code = 2;
+                    break;
+                }
+            }
+        }
+        if (code) goto done;
+    }
+
+    /* ---- inverse dynamics (3.2), residuals, state */
+    {
+        double vout[MAXNV];
+        for (int j = 0; j < nv; j++) vout[j] = v0[j] + vsmc[j];
+        matvec(M, vout, tau_req, nv, nv);
+        for (int j = 0; j < nv; j++) {
+            tau_req[j] = tau_req[j] + bias[j];
+            tau[j] = self->clip ? fmin(fmax(tau_req[j], self->tau_lo[j]), self->tau_hi[j]) : tau_req[j];
+            if (self->clip && (isnan(tau_req[j]))) tau[j] = tau_req[j];
+        }
+        for (int t = 0; t < self->ntask; t++) {
+            const int m = self->task[t].m;
+            for (int i = 0; i < m; i++) {
+                double av = 0.0;
+                for (int c = 0; c < nv; c++) av += self->A[t][i * nv + c] * v0[c];
+                res_out[t][i] = av - self->b[t][i];
+                res_int[t][i] += self->dt * res_out[t][i];
+            }
+        }
+        for (int j = 0; j < nv; j++) {
+            q0d[j] = q0d[j] + self->dt * v0[j];
+            if (self->sliding) iu[j] += self->dt * u[j];
+            if (tau[j] != tau_req[j]) code = 3; /* clipped */
+        }
+    }
+done:
+    release(&B);
+    return PyLong_FromLong(code);
+fail:
+    release(&B);
+    return NULL;
+}
+
+static PyMethodDef Kernel_methods[] = {
+    {"step", (PyCFunction)(void (*)(void))Kernel_step, METH_FASTCALL, "One fused closed-form tick; see the module doc."},
+    {NULL, NULL, 0, NULL}};
+
+static PyObject *Kernel_out_len(Kernel *self, void *c) { return PyLong_FromLong(self->out_len); }
+static PyGetSetDef Kernel_getset[] = {{"out_len", (getter)Kernel_out_len, NULL, "length of the out buffer", NULL},
+                                      {NULL}};
+
+static PyTypeObject KernelType = {
+    PyVarObject_HEAD_INIT(NULL, 0).tp_name = "teleop.common.control.mpsmc._kernel.Kernel",
+    .tp_basicsize = sizeof(Kernel),
+    .tp_flags = Py_TPFLAGS_DEFAULT,
+    .tp_new = PyType_GenericNew,
+    .tp_init = (initproc)Kernel_init,
+    .tp_dealloc = (destructor)Kernel_dealloc,
+    .tp_methods = Kernel_methods,
+    .tp_getset = Kernel_getset,
+    .tp_doc = "Compiled closed-form MPSMC tick (see native.py).",
+};
+
+static struct PyModuleDef moddef = {PyModuleDef_HEAD_INIT, "_kernel", "Compiled MPSMC closed-form tick.", -1, NULL};
+
+PyMODINIT_FUNC PyInit__kernel(void) {
+    /* dgesdd from scipy.linalg.cython_lapack (the LAPACK that scipy.linalg.lapack.dgesdd wraps) */
+    PyObject *lapack = PyImport_ImportModule("scipy.linalg.cython_lapack");
+    if (!lapack) return NULL;
+    PyObject *capi = PyObject_GetAttrString(lapack, "__pyx_capi__");
+    Py_DECREF(lapack);
+    if (!capi) return NULL;
+    PyObject *cap = PyDict_GetItemString(capi, "dgesdd");
+    if (!cap) {
+        Py_DECREF(capi);
+        PyErr_SetString(PyExc_ImportError, "scipy.linalg.cython_lapack has no dgesdd");
+        return NULL;
+    }
+    dgesdd_ = (dgesdd_t)PyCapsule_GetPointer(cap, PyCapsule_GetName(cap));
+    Py_DECREF(capi);
+    if (!dgesdd_) return NULL;
+    if (PyType_Ready(&KernelType) < 0) return NULL;
+    PyObject *m = PyModule_Create(&moddef);
+    if (!m) return NULL;
+    Py_INCREF(&KernelType);
+    if (PyModule_AddObject(m, "Kernel", (PyObject *)&KernelType) < 0) {
+        Py_DECREF(&KernelType);
+        Py_DECREF(m);
+        return NULL;
+    }
+    return m;
+}

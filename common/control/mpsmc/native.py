@@ -1,0 +1,207 @@
+"""The opt-in compiled closed-form tick of the MPSMC (``MPSMCConfig.kernel = "native"``).
+
+The numpy path of :meth:`MPSMC.step <teleop.common.control.mpsmc.controller.MPSMC.step>`
+spends about 150 numpy calls of 1-5 µs per tick after the pinocchio snapshot. This
+module packs the controller once into the C kernel ``_kernel.c`` (built by
+``pip install -e .``) and calls it once per tick with the snapshot's arrays. The
+kernel fuses, for the joint manifold (the stations' controller):
+
+* the task terms A_i = M_i J_i, b_i = M_i (ẍ_r - J̇_i q̇) - D_i ė_i - K_i e_i + F_i (3.59)/(3.79);
+* Σ_q = q̇ - q̇_0 (3.46)/(4.3) and the super-twisting law (3.55)/(4.4) with (3.80);
+* the friction estimate (3.78) and the bias n̂ + τ̂_f - J_0ᵀ F̂ of (3.2);
+* the closed-form hierarchy (3.64)/(2.1), one LAPACK ``dgesdd`` per level (the routine
+  and workspace of the numpy path's :func:`~teleop.common.control.hqp._svd`);
+* the torque (3.65b)/(3.68) and joint-range (3.65c) rows checked on that v_0;
+* τ = B̂ (v_0 + v_smc) + bias (3.2), clipped, and the state updates.
+
+What stays in Python: the pinocchio snapshot (:meth:`RobotModel.compute`, pinocchio's
+algorithms), the task references, ``log3`` of the orientation error (pinocchio), the
+delay prediction (3.72)-(3.77), and every tick whose closed form fails a limit row: the
+kernel then changes nothing and the numpy tick runs the QP cascade (3.65)-(3.67) from the
+same snapshot. Results equal the numpy path to rounding (tests/test_native_kernel.py),
+not bit for bit: the default stays ``"numpy"``, which the lockstep golden digests pin.
+
+Supported: tasks :class:`PositionTask`, :class:`OrientationTask`, :class:`JointTask`
+(exact types), limits :class:`TorqueLimit` and :class:`JointPositionLimit` (exact types),
+manifold ``"joint"``, either super-twisting law, with or without sliding, friction and
+delay prediction. Anything else raises :class:`ConfigError` on ``kernel``. Tasks,
+impedances, weights and limits are packed when the controller is built (and again when
+``config`` or ``limits`` is replaced); references and forces are read every tick.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pinocchio as pin
+from teleop.common.control.mpsmc.controller import ControlOutput
+from teleop.common.control.mpsmc.controller import log as _log
+from teleop.common.control.mpsmc.limits import JointPositionLimit, TorqueLimit
+from teleop.common.control.mpsmc.tasks import JointTask, OrientationTask, PositionTask
+from teleop.common.control.robot_model import Kinematics, RobotModel
+from teleop.common.errors import ConfigError
+
+__all__ = ["NativeKernel", "available"]
+
+_KINDS = {PositionTask: 0, OrientationTask: 1, JointTask: 2}
+_LIMITS = {TorqueLimit: 0, JointPositionLimit: 1}
+_MAXNV, _MAXM, _MAXT, _MAXL, _MAXLIM = 12, 12, 6, 4, 4
+
+
+def _module():
+    """The compiled module, or ConfigError("kernel") saying how to build it."""
+    try:
+        from teleop.common.control.mpsmc import _kernel
+    except ImportError as exc:
+        raise ConfigError(
+            "kernel",
+            "'native' needs the compiled MPSMC tick teleop.common.control.mpsmc._kernel, which is not built "
+            f"in this installation ({exc}); build it with `pip install -e .` (or ./dev setup), which compiles "
+            "common/control/mpsmc/_kernel.c with the C compiler, or use kernel = 'numpy'",
+        ) from exc
+    return _kernel
+
+
+def available() -> bool:
+    """Whether the compiled kernel can be imported here."""
+    try:
+        _module()
+    except ConfigError:
+        return False
+    return True
+
+
+class NativeKernel:
+    """One controller packed for the compiled kernel.
+
+    Args:
+        ctrl: the :class:`~teleop.common.control.mpsmc.controller.MPSMC` it serves.
+
+    Raises:
+        ConfigError: ``kernel``: the module is not built, or the controller uses
+            something the kernel does not implement (named in the message).
+    """
+
+    def __init__(self, ctrl) -> None:
+        mod = _module()
+        cfg = ctrl.config
+        nv = ctrl.nv
+        why = []
+        if cfg.manifold != "joint":
+            why.append(f"manifold {cfg.manifold!r} (only 'joint')")
+        if not isinstance(ctrl.model, RobotModel):
+            why.append(f"model {type(ctrl.model).__name__} (only RobotModel)")
+        if ctrl.model.nq != nv:
+            why.append("nq != nv")
+        if nv > _MAXNV:
+            why.append(f"nv = {nv} > {_MAXNV}")
+        if len(ctrl.tasks) > _MAXT or len(ctrl.levels) > _MAXL:
+            why.append(f"{len(ctrl.tasks)} tasks in {len(ctrl.levels)} levels (at most {_MAXT} in {_MAXL})")
+        for t in ctrl.tasks:
+            if type(t) not in _KINDS:
+                why.append(f"task {t.name!r} of type {type(t).__name__}")
+            elif t.dim > _MAXM:
+                why.append(f"task {t.name!r} of dimension {t.dim} > {_MAXM}")
+        if len(ctrl.limits) > _MAXLIM:
+            why.append(f"{len(ctrl.limits)} limits (at most {_MAXLIM})")
+        for lim in ctrl.limits:
+            if type(lim) not in _LIMITS:
+                why.append(f"limit {lim.name!r} of type {type(lim).__name__}")
+            elif type(lim) is JointPositionLimit and lim.lower.shape != (nv,):
+                why.append(f"limit {lim.name!r} with bounds of shape {lim.lower.shape}")
+        if why:
+            raise ConfigError("kernel", "the native kernel does not implement: " + "; ".join(why) + "; use kernel = 'numpy'")
+        ip: list[int] = [nv, len(ctrl.tasks), len(ctrl.levels), int(cfg.sliding),
+                         0 if cfg.smc_law == "unit_vector" else 1, int(cfg.clip_torque), int(ctrl.friction is not None),
+                         len(ctrl.limits)]
+        dp: list[float] = [cfg.qp_regularization, cfg.dt, cfg.unit_eps, cfg.lower_task_damping]
+        sta = ctrl._sta
+        for a in (sta.k1, sta.k2, ctrl._tau_lo, ctrl._tau_hi):
+            dp += np.asarray(a, dtype=float).tolist()
+        fr = ctrl.friction
+        if fr is not None:
+            dp.append(float(fr.smoothing))
+            for a in (fr.viscous, fr.coulomb, fr._drop, fr._neg_alpha):
+                dp += np.asarray(a, dtype=float).tolist()
+        out_len = 5 * nv
+        for li, group in enumerate(ctrl.levels):
+            for t in group:
+                kind = _KINDS[type(t)]
+                idx = t.joints if kind == 2 else t.axes
+                ip += [kind, t.dim, li, *[int(i) for i in idx]]
+                dp.append(t.weight)
+                for X in (t.impedance.M, t.impedance.D, t.impedance.K):
+                    dp += np.asarray(X, dtype=float).ravel().tolist()
+                out_len += 3 * t.dim
+        for lim in ctrl.limits:
+            if type(lim) is TorqueLimit:
+                ip += [0, int(lim.sliding_share)]
+                dp.append(0.0)
+            else:
+                ip += [1, 0]
+                dp.append(lim.horizon)
+            dp += np.asarray(lim.lower, dtype=float).tolist() + np.asarray(lim.upper, dtype=float).tolist()
+        self._k = mod.Kernel(np.array(ip, dtype=np.int32), np.array(dp, dtype=np.float64))
+        if self._k.out_len != out_len:  # pragma: no cover - layout mismatch between the two sides
+            raise ConfigError("kernel", f"native layout mismatch: {self._k.out_len} != {out_len}")
+        self.out_len = out_len
+        self.config = cfg
+        self.limits = ctrl.limits
+        self._tasks = tuple((t, _KINDS[type(t)]) for t in ctrl.tasks)
+        self._dims = tuple(t.dim for t in ctrl.tasks)
+
+    def tick(self, ctrl, q, v, ve, v_sigma, t_eval, kin, f_meas, t_start):
+        """One closed-form tick; the ControlOutput, or None to run the numpy tick.
+
+        Same arguments as the controller's ``_tick``; on success it also advances the
+        controller's clock, status counts and predictor, as ``_tick`` does.
+        """
+        if type(kin) is not Kinematics:
+            return None
+        t_k = time.perf_counter()
+        nv = ctrl.nv
+        out = np.empty(self.out_len)
+        args = [kin.M, kin.h, kin.q, kin.v, v_sigma, f_meas, ctrl._nominal.value, ctrl._sta.integral, out]
+        res_int = ctrl._res_int
+        for k, (task, kind) in enumerate(self._tasks):
+            ref = task._reference_at(t_eval)
+            if kind == 0:
+                _, p, J, a, pd = kin._frame(task.frame)
+                args += (res_int[k], p, J, a, pd, ref[0], ref[1], ref[2], task._force)
+            elif kind == 1:
+                R, _, J, a, w = kin._frame(task.frame)
+                args += (res_int[k], pin.log3(R @ ref[0].T), J, a, w, ref[1], ref[2], task._force)
+            else:
+                args += (res_int[k], ref[0], ref[1], ref[2], task._force)
+        code = self._k.step(*args)
+        if code == 1 or code == 2:
+            return None
+        t_qp = time.perf_counter()
+        cfg = ctrl.config
+        tau, tau_req, v0, v_smc, s = out[:nv], out[nv:2 * nv], out[2 * nv:3 * nv], out[3 * nv:4 * nv], out[4 * nv:5 * nv]
+        res, err, s0 = [], [], []
+        o = 5 * nv
+        for m in self._dims:
+            res.append(out[o:o + m])
+            err.append(out[o + m:o + 2 * m])
+            s0.append(out[o + 2 * m:o + 3 * m])
+            o += 3 * m
+        if not ctrl._sigma0:
+            ctrl._sigma0 = [x.copy() for x in s0]
+        if ctrl._predictor is not None:
+            ctrl._predictor.push(v0, v0 + v_smc)
+        ctrl._t += cfg.dt
+        ctrl.status_counts["ok"] += 1
+        if ctrl._last_status != "ok":
+            _log.info("MPSMC status %s -> %s at t=%.3f s%s", ctrl._last_status, "ok", ctrl._t - cfg.dt, "")
+            ctrl._last_status = "ok"
+        t_end = time.perf_counter()
+        return ControlOutput(
+            tau=tau, tau_requested=tau_req, status="ok", v0=v0, v_smc=v_smc, sigma_q=s, task_sigma=(),
+            task_residual=tuple(res), task_error=tuple(err), qp_status=ctrl._closed_form_status,
+            saturated=code == 3, qp=None,
+            # the kernel fuses the sliding mode and the closed form: both are under "qp"
+            timings={"model": t_k - t_start, "sliding": 0.0, "qp": t_qp - t_k, "total": t_end - t_start},
+            message="",
+        )
