@@ -1,11 +1,12 @@
 """Build of the optional compiled MPSMC tick (everything else is in pyproject.toml).
 
 ``pip install -e .`` (``./dev setup``) compiles ``common/control/mpsmc/_kernel.c`` with the
-system C compiler and the Python headers; it needs no other library at build or link
-time (LAPACK's dgesdd is taken from scipy.linalg.cython_lapack when the module is
-imported). The default controller path (``kernel = "numpy"``) never imports it.
+system C compiler, the Python headers and numpy's headers (numpy is a build
+requirement in pyproject.toml); it links no other library (LAPACK's dgesdd is taken
+from scipy.linalg.cython_lapack when the module is imported). The default controller path (``kernel = "numpy"``) never imports it.
 """
 
+import numpy
 from setuptools import Extension, setup
 
 setup(
@@ -13,6 +14,7 @@ setup(
         Extension(
             "teleop.common.control.mpsmc._kernel",
             sources=["common/control/mpsmc/_kernel.c"],
+            include_dirs=[numpy.get_include()],
             extra_compile_args=["-O2", "-std=c99", "-fno-fast-math"],
         )
     ]

@@ -13,8 +13,8 @@
  *   friction estimate            tau_f = b qdot + (tau_c + (tau_s - tau_c) e^{-alpha|qdot|}) sgn(qdot)  (3.78)
  *   inverse-dynamics bias        n_hat + tau_f - J_0^T F_meas                       (3.2)
  *   closed-form hierarchy        v <- v + (A P)^+_eps (b - A v), P <- P - (A P)^+ (A P)  (3.64)/(2.1)
- *                                (one LAPACK dgesdd per level, the routine scipy's wrapper
- *                                calls on the numpy path, with the same workspace size)
+ *                                (one SVD per level: one-sided Jacobi, with LAPACK's dgesdd,
+ *                                the numpy path's routine, as the fallback)
  *   limit rows on v              torque (3.65b) with the sliding share (3.68), joint range (3.65c)
  *   torque                       tau = B (v_0 + v_smc) + bias, clipped              (3.2)
  *
@@ -27,7 +27,9 @@
  * arguments is packed by native.py, which is the only caller.
  */
 #define PY_SSIZE_T_CLEAN
+#define NPY_NO_DEPRECATED_API NPY_1_7_API_VERSION
 #include <Python.h>
+#include <numpy/arrayobject.h>
 #include <math.h>
 #include <string.h>
 
@@ -76,27 +78,32 @@ typedef struct {
     int iwork[8 * MAXNV];
 } Kernel;
 
-/* ------------------------------------------------------------------ buffers */
+/* ------------------------------------------------------------------ arrays */
+/* The per-tick arrays are read through the numpy C API (a type, layout and size check
+ * and a data pointer): the buffer protocol costs about 0.2-0.4 us per fresh array,
+ * which at ~30 arrays a tick is most of the call. */
 typedef struct {
-    Py_buffer view[64];
     int n;
 } Bufs;
 
-static void release(Bufs *B) {
-    for (int i = 0; i < B->n; i++) PyBuffer_Release(&B->view[i]);
-    B->n = 0;
-}
+static void release(Bufs *B) { B->n = 0; }
 
-/* a C-contiguous float64 buffer of exactly `len` items */
+/* data of a C-contiguous float64 ndarray of exactly `len` items (writable if asked) */
 static double *get(Bufs *B, PyObject *o, Py_ssize_t len, int writable, const char *what) {
-    Py_buffer *v = &B->view[B->n];
-    if (PyObject_GetBuffer(o, v, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0)) < 0) return NULL;
-    B->n++;
-    if (v->itemsize != 8 || !v->format || strcmp(v->format, "d") != 0 || v->len != len * 8) {
-        PyErr_Format(PyExc_ValueError, "native kernel: %s must be float64 with %zd items", what, len);
+    (void)B;
+    if (!PyArray_Check(o) || PyArray_TYPE((PyArrayObject *)o) != NPY_DOUBLE ||
+        !PyArray_IS_C_CONTIGUOUS((PyArrayObject *)o) || PyArray_SIZE((PyArrayObject *)o) != len ||
+        (writable && !PyArray_ISWRITEABLE((PyArrayObject *)o))) {
+        PyErr_Format(PyExc_ValueError, "native kernel: %s must be a C-contiguous%s float64 array of %zd items", what,
+                     writable ? " writable" : "", len);
         return NULL;
     }
-    return (double *)v->buf;
+    return (double *)PyArray_DATA((PyArrayObject *)o);
+}
+
+static PyObject *new_vector(int n) {
+    npy_intp d = n;
+    return PyArray_SimpleNew(1, &d, NPY_DOUBLE);
 }
 
 /* ------------------------------------------------------------------ helpers */
@@ -110,9 +117,9 @@ static void matvec(const double *X, const double *x, double *y, int r, int c) {
 }
 
 /* SVD of the row-major (r x c) X: X = U diag(S) VT, thin, U (r x k), VT (k x c), k = min(r, c),
- * all row-major on return. LAPACK dgesdd with jobz 'S' on the column-major copy of X and the
- * workspace size scipy's f2py wrapper uses (4 k^2 + max(r, c) + 9 k). Returns LAPACK's info. */
-static int svd(Kernel *K, const double *X, int r, int c, double *U, double *S, double *VT) {
+ * all row-major on return, S descending. LAPACK dgesdd with jobz 'S' on the column-major copy of X
+ * and the workspace size scipy's f2py wrapper uses (4 k^2 + max(r, c) + 9 k). Returns LAPACK's info. */
+static int svd_lapack(Kernel *K, const double *X, int r, int c, double *U, double *S, double *VT) {
     int k = r < c ? r : c;
     double *a = K->AF, *u = K->ucm, *vt = K->vtcm;
     for (int i = 0; i < r; i++)
@@ -125,6 +132,90 @@ static int svd(Kernel *K, const double *X, int r, int c, double *U, double *S, d
         for (int j = 0; j < k; j++) U[i * k + j] = u[j * r + i];
     for (int i = 0; i < k; i++)
         for (int j = 0; j < c; j++) VT[i * c + j] = vt[j * k + i];
+    return 0;
+}
+
+/* One-sided Jacobi (Hestenes) SVD of the column set of W (n columns of length len, column j at
+ * W + j * len), rotations accumulated in the n x n V (column j at V + j * n). On return the
+ * columns of W are orthogonal: W = X V with X the input. Returns 0, or -1 without convergence.
+ * For the 3 x 7 and 17 x 7 matrices of a tick LAPACK's dgesdd costs 6-15 us a call, mostly
+ * set-up; this costs about a tenth of it and is accurate to working precision. */
+static int jacobi(double *W, int len, int n, double *V) {
+    const double tol = 1e-15;
+    for (int i = 0; i < n * n; i++) V[i] = 0.0;
+    for (int i = 0; i < n; i++) V[i * n + i] = 1.0;
+    for (int sweep = 0; sweep < 40; sweep++) {
+        int rotated = 0;
+        for (int p = 0; p < n - 1; p++)
+            for (int q = p + 1; q < n; q++) {
+                double *wp = W + p * len, *wq = W + q * len, al = 0.0, be = 0.0, ga = 0.0;
+                for (int i = 0; i < len; i++) {
+                    al += wp[i] * wp[i];
+                    be += wq[i] * wq[i];
+                    ga += wp[i] * wq[i];
+                }
+                if (ga == 0.0 || fabs(ga) <= tol * sqrt(al * be)) continue;
+                rotated = 1;
+                double zeta = (be - al) / (2.0 * ga);
+                double t = (zeta >= 0 ? 1.0 : -1.0) / (fabs(zeta) + sqrt(1.0 + zeta * zeta));
+                double cs = 1.0 / sqrt(1.0 + t * t), sn = cs * t;
+                for (int i = 0; i < len; i++) {
+                    double x = wp[i], y = wq[i];
+                    wp[i] = cs * x - sn * y;
+                    wq[i] = sn * x + cs * y;
+                }
+                double *vp = V + p * n, *vq = V + q * n;
+                for (int i = 0; i < n; i++) {
+                    double x = vp[i], y = vq[i];
+                    vp[i] = cs * x - sn * y;
+                    vq[i] = sn * x + cs * y;
+                }
+            }
+        if (!rotated) return 0;
+    }
+    return -1;
+}
+
+/* The SVD of svd_lapack by one-sided Jacobi (on the columns of X if r >= c, else of X^T), with
+ * LAPACK as the fallback when Jacobi does not converge or meets a non-finite value. */
+static int svd(Kernel *K, const double *X, int r, int c, double *U, double *S, double *VT) {
+    int k = r < c ? r : c, tall = r >= c, len = tall ? r : c, n = tall ? c : r;
+    double *W = K->AF, *V = K->vtcm, nrm[MAXNV];
+    int order[MAXNV];
+    /* W: the n columns (of X if tall, else of X^T = the rows of X), each contiguous */
+    for (int i = 0; i < r; i++)
+        for (int j = 0; j < c; j++) {
+            if (tall) W[j * r + i] = X[i * c + j];
+            else W[i * c + j] = X[i * c + j];
+        }
+    if (jacobi(W, len, n, V) != 0) return svd_lapack(K, X, r, c, U, S, VT);
+    for (int j = 0; j < n; j++) {
+        double ss = 0.0;
+        for (int i = 0; i < len; i++) ss += W[j * len + i] * W[j * len + i];
+        nrm[j] = sqrt(ss);
+        if (!isfinite(nrm[j])) return svd_lapack(K, X, r, c, U, S, VT);
+        order[j] = j;
+    }
+    for (int a = 1; a < n; a++) /* descending, stable */
+        for (int b = a; b > 0 && nrm[order[b]] > nrm[order[b - 1]]; b--) {
+            int tmp = order[b];
+            order[b] = order[b - 1];
+            order[b - 1] = tmp;
+        }
+    /* tall: X = (W / S) S V^T: U = W / S (len x n), VT = V^T.  wide: X^T = (W / S) S V^T, so
+     * X = V S (W / S)^T: U = V (r x r), VT = (W / S)^T (r x c). */
+    for (int a = 0; a < k; a++) {
+        int j = order[a];
+        double sj = nrm[j], inv = sj > 0 ? 1.0 / sj : 0.0;
+        S[a] = sj;
+        if (tall) {
+            for (int i = 0; i < r; i++) U[i * k + a] = W[j * r + i] * inv;
+            for (int i = 0; i < c; i++) VT[a * c + i] = V[j * n + i];
+        } else {
+            for (int i = 0; i < r; i++) U[i * k + a] = V[j * n + i];
+            for (int i = 0; i < c; i++) VT[a * c + i] = W[j * c + i] * inv;
+        }
+    }
     return 0;
 }
 
@@ -182,7 +273,7 @@ static int Kernel_init(Kernel *self, PyObject *args, PyObject *kw) {
         for (int j = 0; j < nv; j++) self->fdrop[j] = D();
         for (int j = 0; j < nv; j++) self->fnalpha[j] = D();
     }
-    int prev_level = -1, out_len = 5 * nv, nargs = 9;
+    int prev_level = -1, out_len = 5 * nv, nargs = 8;
     for (int t = 0; t < self->ntask; t++) {
         Task *T = &self->task[t];
         T->kind = I();
@@ -238,15 +329,15 @@ fail:
 }
 
 /*
- * step(M, h, qe, ve, v_sigma, f_meas, qdot0, int_u, out, <per task: res_int, inputs...>) -> int
+ * step(M, h, qe, ve, v_sigma, f_meas, qdot0, int_u, <per task: res_int, inputs...>)
  *
  * inputs of a position task:    p (3), J (6 nv), Jdot_qdot (6), J v (6), x_r, xd_r, xdd_r, F (m each)
  * inputs of an orientation task: log3(R R_r^T) (3), J, Jdot_qdot, J v, omega_r (3), omega_dot_r (3), F (m)
  * inputs of a joint task:        q_r, qd_r, qdd_r, F (m each)
  *
- * out: tau, tau_requested, v_0, v_smc, Sigma_q (nv each), then per task I_i(v_0), e_i, sigma0_i.
- * Returns 0 (state committed), 3 (state committed, torque clipped), 1 (closed form not
- * finite) or 2 (a limit row fails); on 1 and 2 no state was changed.
+ * Returns, with the state committed, (saturated, tau, tau_requested, v_0, v_smc, Sigma_q,
+ * (I_i(v_0), ...), (e_i, ...), (sigma0_i, ...)), fresh arrays; or the int 1 (closed form
+ * not finite) or 2 (a limit row fails), with no state changed.
  */
 static PyObject *Kernel_step(Kernel *self, PyObject *const *args, Py_ssize_t nargs) {
     const int nv = self->nv;
@@ -259,7 +350,9 @@ static PyObject *Kernel_step(Kernel *self, PyObject *const *args, Py_ssize_t nar
     B.n = 0;
     int code = 0, a = 0;
     const Task *T0 = &self->task[0];
-    double *M = get(&B, args[a++], nv * nv, 0, "M"), *h, *qe, *ve, *vs, *fm, *q0d, *iu, *out;
+    PyObject *outs[5 + 3 * MAXT] = {NULL};
+    int saturated = 0;
+    double *M = get(&B, args[a++], nv * nv, 0, "M"), *h, *qe, *ve, *vs, *fm, *q0d, *iu;
     if (!M) goto fail;
     if (!(h = get(&B, args[a++], nv, 0, "h"))) goto fail;
     if (!(qe = get(&B, args[a++], nv, 0, "q"))) goto fail;
@@ -268,20 +361,23 @@ static PyObject *Kernel_step(Kernel *self, PyObject *const *args, Py_ssize_t nar
     if (!(fm = get(&B, args[a++], T0->m, 0, "f_meas"))) goto fail;
     if (!(q0d = get(&B, args[a++], nv, 1, "qdot_0"))) goto fail;
     if (!(iu = get(&B, args[a++], nv, 1, "integral"))) goto fail;
-    if (!(out = get(&B, args[a++], self->out_len, 1, "out"))) goto fail;
-    double *tau = out, *tau_req = out + nv, *v0 = out + 2 * nv, *vsmc = out + 3 * nv, *s = out + 4 * nv;
+    /* fresh output arrays (a caller may keep them): tau, tau_req, v0, v_smc, Sigma_q, then
+     * per task I_i(v_0), e_i, sigma0_i */
+    const int nout = 5 + 3 * self->ntask;
+    for (int k = 0; k < nout; k++) {
+        outs[k] = new_vector(k < 5 ? nv : self->task[(k - 5) / 3].m);
+        if (!outs[k]) goto fail;
+    }
+#define OUT(k) ((double *)PyArray_DATA((PyArrayObject *)outs[k]))
+    double *tau = OUT(0), *tau_req = OUT(1), *v0 = OUT(2), *vsmc = OUT(3), *s = OUT(4);
     double *res_int[MAXT], *res_out[MAXT], *e_out[MAXT], *s0_out[MAXT];
     double J0[MAXM * MAXNV];
-    {
-        double *o = out + 5 * nv;
-        for (int t = 0; t < self->ntask; t++) {
-            int m = self->task[t].m;
-            res_out[t] = o;
-            e_out[t] = o + m;
-            s0_out[t] = o + 2 * m;
-            o += 3 * m;
-        }
+    for (int t = 0; t < self->ntask; t++) {
+        res_out[t] = OUT(5 + 3 * t);
+        e_out[t] = OUT(6 + 3 * t);
+        s0_out[t] = OUT(7 + 3 * t);
     }
+#undef OUT
 
     /* ---- task terms (tasks.py: Task.terms) */
     for (int t = 0; t < self->ntask; t++) {
@@ -512,14 +608,38 @@ static PyObject *Kernel_step(Kernel *self, PyObject *const *args, Py_ssize_t nar
         for (int j = 0; j < nv; j++) {
             q0d[j] = q0d[j] + self->dt * v0[j];
             if (self->sliding) iu[j] += self->dt * u[j];
-            if (tau[j] != tau_req[j]) code = 3; /* clipped */
+            if (tau[j] != tau_req[j]) saturated = 1;
         }
     }
 done:
     release(&B);
-    return PyLong_FromLong(code);
+    if (code) {
+        for (int k = 0; k < 5 + 3 * MAXT; k++) Py_XDECREF(outs[k]);
+        return PyLong_FromLong(code);
+    }
+    {
+        const int nt = self->ntask;
+        PyObject *res = PyTuple_New(nt), *err = PyTuple_New(nt), *s0 = PyTuple_New(nt), *ret = NULL;
+        if (res && err && s0) {
+            for (int t = 0; t < nt; t++) { /* the tuples take the references */
+                PyTuple_SET_ITEM(res, t, outs[5 + 3 * t]);
+                PyTuple_SET_ITEM(err, t, outs[6 + 3 * t]);
+                PyTuple_SET_ITEM(s0, t, outs[7 + 3 * t]);
+                outs[5 + 3 * t] = outs[6 + 3 * t] = outs[7 + 3 * t] = NULL;
+            }
+            ret = Py_BuildValue("(OOOOOONNN)", saturated ? Py_True : Py_False, outs[0], outs[1], outs[2], outs[3],
+                                outs[4], res, err, s0);
+            res = err = s0 = NULL;
+        }
+        Py_XDECREF(res);
+        Py_XDECREF(err);
+        Py_XDECREF(s0);
+        for (int k = 0; k < 5 + 3 * MAXT; k++) Py_XDECREF(outs[k]);
+        return ret;
+    }
 fail:
     release(&B);
+    for (int k = 0; k < 5 + 3 * MAXT; k++) Py_XDECREF(outs[k]);
     return NULL;
 }
 
@@ -561,6 +681,7 @@ PyMODINIT_FUNC PyInit__kernel(void) {
     dgesdd_ = (dgesdd_t)PyCapsule_GetPointer(cap, PyCapsule_GetName(cap));
     Py_DECREF(capi);
     if (!dgesdd_) return NULL;
+    import_array();
     if (PyType_Ready(&KernelType) < 0) return NULL;
     PyObject *m = PyModule_Create(&moddef);
     if (!m) return NULL;

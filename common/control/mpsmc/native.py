@@ -124,7 +124,7 @@ class NativeKernel:
             dp.append(float(fr.smoothing))
             for a in (fr.viscous, fr.coulomb, fr._drop, fr._neg_alpha):
                 dp += np.asarray(a, dtype=float).tolist()
-        out_len = 5 * nv
+        out_len = 5 * nv  # the outputs: 5 vectors of nv, 3 of each task's dimension
         for li, group in enumerate(ctrl.levels):
             for t in group:
                 kind = _KINDS[type(t)]
@@ -160,9 +160,7 @@ class NativeKernel:
         if type(kin) is not Kinematics:
             return None
         t_k = time.perf_counter()
-        nv = ctrl.nv
-        out = np.empty(self.out_len)
-        args = [kin.M, kin.h, kin.q, kin.v, v_sigma, f_meas, ctrl._nominal.value, ctrl._sta.integral, out]
+        args = [kin.M, kin.h, kin.q, kin.v, v_sigma, f_meas, ctrl._nominal.value, ctrl._sta.integral]
         res_int = ctrl._res_int
         for k, (task, kind) in enumerate(self._tasks):
             ref = task._reference_at(t_eval)
@@ -174,19 +172,12 @@ class NativeKernel:
                 args += (res_int[k], pin.log3(R @ ref[0].T), J, a, w, ref[1], ref[2], task._force)
             else:
                 args += (res_int[k], ref[0], ref[1], ref[2], task._force)
-        code = self._k.step(*args)
-        if code == 1 or code == 2:
+        r = self._k.step(*args)
+        if type(r) is int:  # 1: closed form not finite, 2: a limit row fails
             return None
         t_qp = time.perf_counter()
         cfg = ctrl.config
-        tau, tau_req, v0, v_smc, s = out[:nv], out[nv:2 * nv], out[2 * nv:3 * nv], out[3 * nv:4 * nv], out[4 * nv:5 * nv]
-        res, err, s0 = [], [], []
-        o = 5 * nv
-        for m in self._dims:
-            res.append(out[o:o + m])
-            err.append(out[o + m:o + 2 * m])
-            s0.append(out[o + 2 * m:o + 3 * m])
-            o += 3 * m
+        saturated, tau, tau_req, v0, v_smc, s, res, err, s0 = r
         if not ctrl._sigma0:
             ctrl._sigma0 = [x.copy() for x in s0]
         if ctrl._predictor is not None:
@@ -199,8 +190,8 @@ class NativeKernel:
         t_end = time.perf_counter()
         return ControlOutput(
             tau=tau, tau_requested=tau_req, status="ok", v0=v0, v_smc=v_smc, sigma_q=s, task_sigma=(),
-            task_residual=tuple(res), task_error=tuple(err), qp_status=ctrl._closed_form_status,
-            saturated=code == 3, qp=None,
+            task_residual=res, task_error=err, qp_status=ctrl._closed_form_status,
+            saturated=saturated, qp=None,
             # the kernel fuses the sliding mode and the closed form: both are under "qp"
             timings={"model": t_k - t_start, "sliding": 0.0, "qp": t_qp - t_k, "total": t_end - t_start},
             message="",
