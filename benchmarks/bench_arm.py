@@ -30,8 +30,13 @@ The headline (issue 15): ``.venv/bin/python benchmarks/bench_arm.py --duration 6
 (``SCHED_FIFO``, where the OS allows); ``--pin`` pins the master's loop to CPU 0 and the
 slave's to CPU 1.
 
+``--kernels numpy,native`` (the default) runs every part once per value of the
+stations' ``kernel`` option, side by side: the numpy reference path of the MPSMC and
+its opt-in compiled closed-form tick (:mod:`teleop.common.control.mpsmc.native`); the
+MPSMC's CPU time on the thread is printed beside its wall time.
+
 Usage: ``.venv/bin/python benchmarks/bench_arm.py [--duration 20] [--ticks 1500] [--rates 250,1000]
-[--skip-realtime] [--rt-priority N] [--pin]``
+[--skip-realtime] [--rt-priority N] [--pin] [--kernels numpy,native]``
 """
 
 from __future__ import annotations
@@ -86,7 +91,24 @@ def _ratio(a: np.ndarray, b: np.ndarray) -> str:
             f"x{np.percentile(a, 99) / max(np.percentile(b, 99), 1e-12):5.1f} p99")
 
 
-def bench_inprocess(rate: int, ticks: int) -> dict[str, dict[str, np.ndarray]]:
+def _kernel_overrides(kernel: str) -> list[str]:
+    return [f'master.options.kernel="{kernel}"', f'slave.options.kernel="{kernel}"']
+
+
+class _CpuTimed:
+    """Wraps a controller's ``step`` to keep its CPU time on the thread (``thread_time_ns``)."""
+
+    def __init__(self, ctrl) -> None:
+        self.step_fn, self.cpu = ctrl.step, 0.0
+
+    def __call__(self, *a, **kw):
+        c0 = time.thread_time_ns()
+        out = self.step_fn(*a, **kw)
+        self.cpu = (time.thread_time_ns() - c0) * 1e-9
+        return out
+
+
+def bench_inprocess(rate: int, ticks: int, kernel: str = "numpy") -> dict[str, dict[str, np.ndarray]]:
     """Times ``ticks`` steps of each station node in lockstep, in this process."""
     import mujoco
     import teleop.master  # noqa: F401  (registers the station factories)
@@ -96,7 +118,7 @@ def bench_inprocess(rate: int, ticks: int) -> dict[str, dict[str, np.ndarray]]:
     from teleop.common.runtime.mcaplog import McapLog
     from teleop.common.runtime.node import StationNode
 
-    sc = load_scenario(SCENARIO, RATES[rate] + [f"scenario.duration={ticks / rate + 0.1}"])
+    sc = load_scenario(SCENARIO, RATES[rate] + [f"scenario.duration={ticks / rate + 0.1}"] + _kernel_overrides(kernel))
     pair = LoopbackPair()
     tmp = Path(tempfile.mkdtemp(prefix="bench_arm_inproc_"))
     logs = {r: McapLog(tmp / f"{r}.mcap", chunk_size=sc.log.chunk_size, flush_interval_s=None, background=True)
@@ -105,10 +127,14 @@ def bench_inprocess(rate: int, ticks: int) -> dict[str, dict[str, np.ndarray]]:
              for r in ("master", "slave")}
     ep = {"master": pair.master, "slave": pair.slave}
     inbox = {r: LockstepInbox(n) for r, n in nodes.items()}
-    keys = ("node", "cpu", "station", "control", "qp", "plant", "floor_pin", "floor_mj", "closed_form")
+    keys = ("node", "cpu", "station", "control", "control_cpu", "qp", "plant", "floor_pin", "floor_mj", "closed_form")
     times: dict[str, dict[str, list[float]]] = {r: {k: [] for k in keys} for r in nodes}
     scratch = {r: (n.station.core.ctrl.model.pin_model.createData(), mujoco.MjData(n.station.core.plant.model))
                for r, n in nodes.items()}
+    timers = {}
+    for r, n in nodes.items():
+        ctrl = n.station.core.ctrl
+        timers[r] = ctrl.step = _CpuTimed(ctrl)  # an instance attribute shadows the method
     for n in nodes.values():
         n.publish()
     load0 = os.getloadavg()[0]
@@ -134,6 +160,7 @@ def bench_inprocess(rate: int, ticks: int) -> dict[str, dict[str, np.ndarray]]:
                 rec["cpu"].append((c1 - c0) * 1e-9)
                 rec["station"].append(tm["control"] + tm["plant"])
                 rec["control"].append(tm["control"])
+                rec["control_cpu"].append(timers[role].cpu)
                 rec["qp"].append(tm["qp"])
                 rec["plant"].append(tm["plant"])
                 rec["closed_form"].append(core.last.qp is None)
@@ -145,7 +172,7 @@ def bench_inprocess(rate: int, ticks: int) -> dict[str, dict[str, np.ndarray]]:
         gc.unfreeze()
         for lg in logs.values():
             lg.close()
-    print(f"\nin process, {rate} Hz ({1e6 / rate:.0f} us period), {ticks} ticks per station, "
+    print(f"\nin process, MPSMC kernel {kernel!r}, {rate} Hz ({1e6 / rate:.0f} us period), {ticks} ticks per station, "
           f"{nodes['slave'].scenario.slave.substeps} physics steps per tick (load average {load0:.2f} before, "
           f"{os.getloadavg()[0]:.2f} after):")
     out = {}
@@ -158,6 +185,7 @@ def bench_inprocess(rate: int, ticks: int) -> dict[str, dict[str, np.ndarray]]:
         print(f"         MPSMC          {_pct(r['control'])}   floor (pinocchio computeAllTerms) "
               f"{_pct(r['floor_pin'])}   {_ratio(r['control'], r['floor_pin'])}   "
               f"(closed-form fast path on {r['closed_form'].mean():.1%} of ticks)")
+        print(f"           its CPU      {_pct(r['control_cpu'])}")
         print(f"           of which QP  {_pct(r['qp'])}")
         print(f"         plant          {_pct(r['plant'])}   floor (mj_step x sub-steps) {_pct(r['floor_mj'])}   "
               f"{_ratio(r['plant'], r['floor_mj'])}")
@@ -168,10 +196,10 @@ def bench_inprocess(rate: int, ticks: int) -> dict[str, dict[str, np.ndarray]]:
 
 
 def bench_realtime(rate: int, seconds: float, floors: dict[str, dict[str, np.ndarray]] | None = None,
-                   rt_priority: int | None = None, pin: bool = False) -> dict[str, dict[str, float]]:
+                   rt_priority: int | None = None, pin: bool = False, kernel: str = "numpy") -> dict[str, dict[str, float]]:
     """Runs both station processes in real time; returns their loop figures."""
-    out_dir = Path(tempfile.mkdtemp(prefix=f"bench_arm_{rate}_"))
-    ov = RATES[rate] + [f"scenario.duration={seconds}", 'scenario.clock="realtime"',
+    out_dir = Path(tempfile.mkdtemp(prefix=f"bench_arm_{rate}_{kernel}_"))
+    ov = RATES[rate] + _kernel_overrides(kernel) + [f"scenario.duration={seconds}", 'scenario.clock="realtime"',
                         # a long hold: the press lasts the whole run
                         f"master.operator.hold_time={max(1.0, seconds - 6.0)}"]
     ov += loopback_overrides(free_port(), f"teleop/bench-arm-{uuid.uuid4().hex[:8]}")
@@ -192,7 +220,7 @@ def bench_realtime(rate: int, seconds: float, floors: dict[str, dict[str, np.nda
             else:
                 os.environ[k] = v
     load1 = os.getloadavg()[0]
-    print(f"\nreal time, two processes over Zenoh, {rate} Hz, {seconds:g} s "
+    print(f"\nreal time, MPSMC kernel {kernel!r}, two processes over Zenoh, {rate} Hz, {seconds:g} s "
           f"(load average {load0:.2f} before, {load1:.2f} after; logs in {out_dir}"
           f"{'; SCHED_FIFO %d' % rt_priority if rt_priority is not None else ''}"
           f"{'; master loop on CPU 0, slave loop on CPU 1' if pin else ''}):")
@@ -240,32 +268,48 @@ def main() -> None:
                    help="run the station processes with TELEOP_RT_PRIORITY=N (SCHED_FIFO where allowed)")
     p.add_argument("--pin", action="store_true",
                    help="pin the master's loop to CPU 0 and the slave's to CPU 1 (TELEOP_CPUS_MASTER/SLAVE)")
+    p.add_argument("--kernels", default="numpy,native",
+                   help="the stations' MPSMC kernel option values to run side by side (default numpy,native)")
     args = p.parse_args()
     rates = [int(r) for r in args.rates.split(",")]
-    print(f"bench_arm: {os.cpu_count()} CPUs, load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
-    inproc = {rate: bench_inprocess(rate, args.ticks) for rate in rates}
+    kernels = [k for k in args.kernels.split(",") if k]
+    print(f"bench_arm: {os.cpu_count()} CPUs, load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}, "
+          f"kernels {kernels}")
+    inproc = {(rate, kernel): bench_inprocess(rate, args.ticks, kernel) for rate in rates for kernel in kernels}
     lines = []
     if 1000 in rates:
-        for role, r in inproc[1000].items():
-            cf = r["control"][r["closed_form"].astype(bool)]
-            if cf.size:
-                p50, p99 = np.percentile(cf, 50) * 1e6, np.percentile(cf, 99) * 1e6
-                fl = np.percentile(r["floor_pin"], 99) * 1e6
-                lines.append(f"7-DoF MPSMC step (closed form), {role:6s}, in process 1 kHz: p50 {p50:.0f} / p99 "
-                             f"{p99:.0f} us (floor p99 {fl:.0f} us) vs p99 <= 150 us: {_verdict(p99 <= 150)}")
+        for kernel in kernels:
+            for role, r in inproc[1000, kernel].items():
+                cfm = r["closed_form"].astype(bool)
+                cf, cfc = r["control"][cfm], r["control_cpu"][cfm]
+                if cf.size:
+                    p50, p99 = np.percentile(cf, 50) * 1e6, np.percentile(cf, 99) * 1e6
+                    fl = np.percentile(r["floor_pin"], 99) * 1e6
+                    lines.append(f"7-DoF MPSMC step (closed form), kernel {kernel!r}, {role:6s}, in process 1 kHz: p50 "
+                                 f"{p50:.0f} / p99 {p99:.0f} us, CPU p50 {np.percentile(cfc, 50) * 1e6:.0f} / p99 "
+                                 f"{np.percentile(cfc, 99) * 1e6:.0f} us (floor p99 {fl:.0f} us) vs p99 <= 150 us: "
+                                 f"{_verdict(p99 <= 150)}")
+            for role, r in inproc[1000, kernel].items():
+                st = r["station"]
+                lines.append(f"arm station step (MPSMC + plant), kernel {kernel!r}, {role:6s}, in process 1 kHz: p50 "
+                             f"{np.percentile(st, 50) * 1e6:.0f} / p99 {np.percentile(st, 99) * 1e6:.0f} us; node step "
+                             f"CPU p50 {np.percentile(r['cpu'], 50) * 1e6:.0f} / p99 "
+                             f"{np.percentile(r['cpu'], 99) * 1e6:.0f} us")
     if not args.skip_realtime:
         for rate in rates:
-            r = bench_realtime(rate, args.duration, inproc.get(rate), args.rt_priority, args.pin)
-            if rate != 1000:
-                continue
-            if not r:
-                lines.append("arm stations at 1 kHz real time: the run failed: NOT met")
-            for role, v in r.items():
-                lines.append(f"arm {role:6s} 1 kHz real time: deadline misses {v['miss_ratio']:.3%} vs <= 0.1 %: "
-                             f"{_verdict(v['miss_ratio'] <= 1e-3)}; step p50 {v['p50'] * 1e6:.0f} / p99 "
-                             f"{v['p99'] * 1e6:.0f} us vs p99 <= 400 us: {_verdict(v['p99'] <= 400e-6)} "
-                             f"(CPU p50 {v['cpu_p50'] * 1e6:.0f} / p99 {v['cpu_p99'] * 1e6:.0f} us)")
-    print("\ntargets (issue 15):")
+            for kernel in kernels:
+                r = bench_realtime(rate, args.duration, inproc.get((rate, kernel)), args.rt_priority, args.pin, kernel)
+                if rate != 1000:
+                    continue
+                if not r:
+                    lines.append(f"arm stations at 1 kHz real time, kernel {kernel!r}: the run failed: NOT met")
+                for role, v in r.items():
+                    lines.append(f"arm {role:6s} 1 kHz real time, kernel {kernel!r}: deadline misses "
+                                 f"{v['miss_ratio']:.3%} vs <= 0.1 %: {_verdict(v['miss_ratio'] <= 1e-3)}; step p50 "
+                                 f"{v['p50'] * 1e6:.0f} / p99 {v['p99'] * 1e6:.0f} us vs p99 <= 400 us: "
+                                 f"{_verdict(v['p99'] <= 400e-6)} (CPU p50 {v['cpu_p50'] * 1e6:.0f} / p99 "
+                                 f"{v['cpu_p99'] * 1e6:.0f} us)")
+    print(f"\ntargets (issue 15; load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}):")
     if not lines:
         print("  (none at these rates: the targets are at 1000 Hz)")
     for line in lines:

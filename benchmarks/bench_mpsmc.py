@@ -33,10 +33,15 @@ The load average of the machine is printed with the figures: on a shared 2-core
 machine the p99 is set by other processes as much as by the controller, so compare
 figures only within one run (or interleaved runs) and at similar load.
 
+Kernels: each joint-manifold problem runs once per ``--kernels`` entry (default
+``numpy,native``): the numpy reference path and the opt-in compiled closed-form tick
+(:mod:`teleop.common.control.mpsmc.native`), side by side, each with its wall time and
+its CPU time on the thread (``time.thread_time``; less sensitive to other processes).
+
 The issue-15 targets are printed at the end with met / NOT met: the 7-DoF step on the
 closed-form path p99 <= 150 us, the 4-DoF ticks that run the QP cascade p99 <= 300 us.
 
-Run:  ``.venv/bin/python benchmarks/bench_mpsmc.py [--ticks 1500] [--gc] [--pace HZ]``
+Run:  ``.venv/bin/python benchmarks/bench_mpsmc.py [--ticks 1500] [--gc] [--pace HZ] [--kernels numpy,native]``
 """
 
 from __future__ import annotations
@@ -153,16 +158,18 @@ def _wait_until(t_next: float, spin_s: float = 2e-4) -> None:
 
 
 def bench(
-    name: str, setup, ticks: int, keep_gc: bool, fast_path: bool = True, pace_hz: float = 0.0
+    name: str, setup, ticks: int, keep_gc: bool, fast_path: bool = True, pace_hz: float = 0.0, kernel: str = "numpy"
 ) -> dict[str, np.ndarray]:
     ctrl, plant, force = setup()
     if not fast_path:
         ctrl.config = replace(ctrl.config, closed_form_fast_path=False)
+    if kernel != "numpy":
+        ctrl.config = replace(ctrl.config, kernel=kernel)  # packed at the first tick (ConfigError if unusable)
     qp_backends.available_solvers()
     rec = _Recorder(qp_backends._REGISTRY["piqp"])
     qp_backends._REGISTRY["piqp"] = rec
     try:
-        step, model_t, sliding_t, qp_t, floor_pin, floor_qp, nqp, cf = [], [], [], [], [], [], [], []
+        step, cpu, model_t, sliding_t, qp_t, floor_pin, floor_qp, nqp, cf = [], [], [], [], [], [], [], [], []
         if not keep_gc:
             gc.collect()
             gc.freeze()
@@ -175,9 +182,11 @@ def bench(
             q, v = plant.q, plant.v
             f = force(k)
             rec.calls.clear()
+            c0 = time.thread_time()
             t0 = time.perf_counter()
             out = ctrl.step(q, v, f_ext=f)
             t1 = time.perf_counter()
+            cpu.append(time.thread_time() - c0)
             step.append(t1 - t0)
             model_t.append(out.timings["model"])
             sliding_t.append(out.timings["sliding"])
@@ -197,13 +206,13 @@ def bench(
     finally:
         qp_backends._REGISTRY["piqp"] = rec.backend
         gc.enable()
-    r = {k: np.array(v)[50:] for k, v in {"step": step, "model": model_t, "sliding": sliding_t, "qp": qp_t,
+    r = {k: np.array(v)[50:] for k, v in {"step": step, "cpu": cpu, "model": model_t, "sliding": sliding_t, "qp": qp_t,
                                               "floor_pin": floor_pin, "floor_qp": floor_qp, "nqp": nqp, "cf": cf}.items()}
     floor = r["floor_pin"] + r["floor_qp"]
     fast = r["cf"].astype(bool)
-    print(f"\n{name}  ({ticks - 50} ticks timed; closed-form fast path on {fast.mean() * 100:.1f} % of them, "
+    print(f"\n{name}, kernel {kernel!r}  ({ticks - 50} ticks timed; closed-form fast path on {fast.mean() * 100:.1f} % of them, "
           f"{np.mean(r['nqp']):.2f} PIQP calls/tick on average; statuses {ctrl.status_counts}; {_load()})")
-    print(f"  controller step          {_pct(r['step'])}")
+    print(f"  controller step          {_pct(r['step'])}   CPU (thread time) {_pct(r['cpu'])}")
     print(f"    model + task terms     {_pct(r['model'])}")
     print(f"    sliding mode           {_pct(r['sliding'])}")
     print(f"    hierarchical QP        {_pct(r['qp'])}")
@@ -228,28 +237,42 @@ def main() -> None:
     ap.add_argument("--no-fast-path", action="store_true", help="run the QP cascade on every tick")
     ap.add_argument("--pace", type=float, default=0.0, metavar="HZ",
                     help="pace the ticks at HZ like the real-time loop (default: back to back)")
+    ap.add_argument("--kernels", default="numpy,native",
+                    help="MPSMCConfig.kernel values to run side by side (default numpy,native)")
     args = ap.parse_args()
+    kernels = [k for k in args.kernels.split(",") if k]
     pacing = f"paced at {args.pace:g} Hz" if args.pace > 0 else "back to back"
-    print(f"{_load()}; ticks {pacing}")
+    print(f"{_load()}; ticks {pacing}; kernels {kernels}")
     res = {}
     for name, setup in (("4dof-3.7", _setup_4dof_37), ("4dof-2lvl", _setup_4dof_2lvl), ("7dof-2lvl", _setup_7dof)):
-        res[name] = bench(name, setup, args.ticks, args.gc, not args.no_fast_path, args.pace)
-    r7 = res["7dof-2lvl"]
-    cf7 = r7["step"][r7["cf"].astype(bool)]
-    print("\ntargets (issue 15):")
-    if cf7.size:
-        p50, p99 = np.percentile(cf7, 50) * 1e6, np.percentile(cf7, 99) * 1e6
-        fl = r7["floor_pin"][r7["cf"].astype(bool)]
-        print(f"  7-DoF MPSMC step (closed-form path): p50 {p50:.0f} / p99 {p99:.0f} us (floor, pinocchio: p50 "
-              f"{np.percentile(fl, 50) * 1e6:.0f} / p99 {np.percentile(fl, 99) * 1e6:.0f} us) vs p99 <= 150 us: "
-              f"{'met' if p99 <= 150 else 'NOT met'}")
+        for kernel in kernels:
+            if kernel != "numpy" and name == "4dof-3.7":
+                continue  # task manifold (3.62): the native kernel implements the joint manifold only
+            res[name, kernel] = bench(name, setup, args.ticks, args.gc, not args.no_fast_path, args.pace, kernel)
+    print(f"\ntargets (issue 15; {_load()}):")
+    for kernel in kernels:
+        r7 = res.get(("7dof-2lvl", kernel))
+        if r7 is None:
+            continue
+        cfm = r7["cf"].astype(bool)
+        if cfm.any():
+            cf7, cpu7, fl = r7["step"][cfm], r7["cpu"][cfm], r7["floor_pin"][cfm]
+            p50, p99 = np.percentile(cf7, 50) * 1e6, np.percentile(cf7, 99) * 1e6
+            print(f"  7-DoF MPSMC step (closed-form path), kernel {kernel!r}: p50 {p50:.0f} / p99 {p99:.0f} us, CPU p50 "
+                  f"{np.percentile(cpu7, 50) * 1e6:.0f} / p99 {np.percentile(cpu7, 99) * 1e6:.0f} us (floor, pinocchio: "
+                  f"p50 {np.percentile(fl, 50) * 1e6:.0f} / p99 {np.percentile(fl, 99) * 1e6:.0f} us) vs p99 <= 150 us: "
+                  f"{'met' if p99 <= 150 else 'NOT met'} (CPU p99: {'met' if np.percentile(cpu7, 99) * 1e6 <= 150 else 'NOT met'})")
     for name in ("4dof-3.7", "4dof-2lvl"):
-        r = res[name]
-        qp = ~r["cf"].astype(bool)
-        if qp.any():
-            p50, p99 = np.percentile(r["step"][qp], 50) * 1e6, np.percentile(r["step"][qp], 99) * 1e6
-            print(f"  {name} ticks that run the QP cascade: p50 {p50:.0f} / p99 {p99:.0f} us vs p99 <= 300 us: "
-                  f"{'met' if p99 <= 300 else 'NOT met'}")
+        for kernel in kernels:
+            r = res.get((name, kernel))
+            if r is None:
+                continue
+            qp = ~r["cf"].astype(bool)
+            if qp.any():
+                p50, p99 = np.percentile(r["step"][qp], 50) * 1e6, np.percentile(r["step"][qp], 99) * 1e6
+                print(f"  {name} ticks that run the QP cascade, kernel {kernel!r}: p50 {p50:.0f} / p99 {p99:.0f} us "
+                      f"vs p99 <= 300 us: {'met' if p99 <= 300 else 'NOT met'}"
+                      + ("  (the cascade is numpy's on either kernel)" if kernel != "numpy" else ""))
 
 
 if __name__ == "__main__":
