@@ -16,6 +16,9 @@ setup(
             sources=["common/control/mpsmc/_kernel.c"],
             include_dirs=[numpy.get_include()],
             extra_compile_args=["-O2", "-std=c99", "-fno-fast-math"],
+            # a machine without a C compiler still installs; kernel = "native" then
+            # fails with a ConfigError that says so (native.py), never a silent numpy run
+            optional=True,
         )
     ]
 )

@@ -232,6 +232,7 @@ static void Kernel_dealloc(Kernel *self) { Py_TYPE(self)->tp_free((PyObject *)se
 
 /* Kernel(ip: int32 buffer, dp: float64 buffer); the layout is native.py's _pack(). */
 static int Kernel_init(Kernel *self, PyObject *args, PyObject *kw) {
+    (void)kw;
     PyObject *io, *dobj;
     Py_buffer ib = {0}, db = {0};
     if (!PyArg_ParseTuple(args, "OO", &io, &dobj)) return -1;
@@ -244,55 +245,55 @@ static int Kernel_init(Kernel *self, PyObject *args, PyObject *kw) {
     const double *dp = (const double *)db.buf;
     Py_ssize_t ni = ib.len / 4, nd = db.len / 8, ii = 0, di = 0;
     int short_ = 0; /* a read past the end gives 0 and is reported at the end */
-#define I() (ii < ni ? ip[ii++] : (short_ = 1, 0))
-#define D() (di < nd ? dp[di++] : (short_ = 1, 0.0))
+#define PI_() (ii < ni ? ip[ii++] : (short_ = 1, 0))
+#define PD_() (di < nd ? dp[di++] : (short_ = 1, 0.0))
     NEED(ib.itemsize == 4 && db.itemsize == 8, "parameters must be int32 and float64");
-    int nv = self->nv = I();
+    int nv = self->nv = PI_();
     NEED(nv >= 1 && nv <= MAXNV, "nv out of range");
-    self->ntask = I();
-    self->nlevel = I();
+    self->ntask = PI_();
+    self->nlevel = PI_();
     NEED(self->ntask >= 1 && self->ntask <= MAXT && self->nlevel >= 1 && self->nlevel <= MAXL, "too many tasks/levels");
-    self->sliding = I();
-    self->law = I();
-    self->clip = I();
-    self->has_fric = I();
-    self->nlim = I();
+    self->sliding = PI_();
+    self->law = PI_();
+    self->clip = PI_();
+    self->has_fric = PI_();
+    self->nlim = PI_();
     NEED(self->nlim >= 0 && self->nlim <= MAXLIM, "too many limits");
-    self->reg = D();
-    self->dt = D();
-    self->ueps = D();
-    self->lam = D();
-    for (int j = 0; j < nv; j++) self->k1[j] = D();
-    for (int j = 0; j < nv; j++) self->k2[j] = D();
-    for (int j = 0; j < nv; j++) self->tau_lo[j] = D();
-    for (int j = 0; j < nv; j++) self->tau_hi[j] = D();
+    self->reg = PD_();
+    self->dt = PD_();
+    self->ueps = PD_();
+    self->lam = PD_();
+    for (int j = 0; j < nv; j++) self->k1[j] = PD_();
+    for (int j = 0; j < nv; j++) self->k2[j] = PD_();
+    for (int j = 0; j < nv; j++) self->tau_lo[j] = PD_();
+    for (int j = 0; j < nv; j++) self->tau_hi[j] = PD_();
     if (self->has_fric) {
-        self->fsmooth = D();
-        for (int j = 0; j < nv; j++) self->fb[j] = D();
-        for (int j = 0; j < nv; j++) self->fc[j] = D();
-        for (int j = 0; j < nv; j++) self->fdrop[j] = D();
-        for (int j = 0; j < nv; j++) self->fnalpha[j] = D();
+        self->fsmooth = PD_();
+        for (int j = 0; j < nv; j++) self->fb[j] = PD_();
+        for (int j = 0; j < nv; j++) self->fc[j] = PD_();
+        for (int j = 0; j < nv; j++) self->fdrop[j] = PD_();
+        for (int j = 0; j < nv; j++) self->fnalpha[j] = PD_();
     }
     int prev_level = -1, out_len = 5 * nv, nargs = 8;
     for (int t = 0; t < self->ntask; t++) {
         Task *T = &self->task[t];
-        T->kind = I();
-        T->m = I();
-        T->level = I();
+        T->kind = PI_();
+        T->m = PI_();
+        T->level = PI_();
         NEED(T->kind >= 0 && T->kind <= 2 && T->m >= 1 && T->m <= MAXM, "bad task");
         NEED(T->level == prev_level || T->level == prev_level + 1, "tasks must be ordered by level");
         if (T->level != prev_level) self->level_first[T->level] = t;
         prev_level = T->level;
         for (int i = 0; i < T->m; i++) {
-            T->idx[i] = I();
+            T->idx[i] = PI_();
             NEED(T->idx[i] >= 0 && T->idx[i] < (T->kind == K_JOINT ? nv : 3), "bad task index");
         }
-        T->weight = D();
+        T->weight = PD_();
         T->sqrtw = sqrt(T->weight);
         int mm = T->m * T->m;
-        for (int i = 0; i < mm; i++) T->Mi[i] = D();
-        for (int i = 0; i < mm; i++) T->Di[i] = D();
-        for (int i = 0; i < mm; i++) T->Ki[i] = D();
+        for (int i = 0; i < mm; i++) T->Mi[i] = PD_();
+        for (int i = 0; i < mm; i++) T->Di[i] = PD_();
+        for (int i = 0; i < mm; i++) T->Ki[i] = PD_();
         out_len += 3 * T->m;
         nargs += 1 + (T->kind == K_JOINT ? 4 : T->kind == K_POSITION ? 8 : 7);
     }
@@ -308,11 +309,11 @@ static int Kernel_init(Kernel *self, PyObject *args, PyObject *kw) {
     NEED(rows <= MAXR, "too many rows in a level");
     for (int k = 0; k < self->nlim; k++) {
         Limit *L = &self->lim[k];
-        L->kind = I();
-        L->share = I();
-        L->horizon = D();
-        for (int j = 0; j < nv; j++) L->lo[j] = D();
-        for (int j = 0; j < nv; j++) L->hi[j] = D();
+        L->kind = PI_();
+        L->share = PI_();
+        L->horizon = PD_();
+        for (int j = 0; j < nv; j++) L->lo[j] = PD_();
+        for (int j = 0; j < nv; j++) L->hi[j] = PD_();
     }
     NEED(!short_ && ii == ni && di == nd, "parameters do not match their layout");
     self->nargs = nargs;
@@ -324,8 +325,8 @@ fail:
     PyBuffer_Release(&ib);
     PyBuffer_Release(&db);
     return -1;
-#undef I
-#undef D
+#undef PI_
+#undef PD_
 }
 
 /*
@@ -647,7 +648,9 @@ static PyMethodDef Kernel_methods[] = {
     {"step", (PyCFunction)(void (*)(void))Kernel_step, METH_FASTCALL, "One fused closed-form tick; see the module doc."},
     {NULL, NULL, 0, NULL}};
 
-static PyObject *Kernel_out_len(Kernel *self, void *c) { return PyLong_FromLong(self->out_len); }
+static PyObject *Kernel_out_len(Kernel *self, void *c) {
+    (void)c;
+    return PyLong_FromLong(self->out_len); }
 static PyGetSetDef Kernel_getset[] = {{"out_len", (getter)Kernel_out_len, NULL, "length of the out buffer", NULL},
                                       {NULL}};
 
@@ -663,7 +666,7 @@ static PyTypeObject KernelType = {
     .tp_doc = "Compiled closed-form MPSMC tick (see native.py).",
 };
 
-static struct PyModuleDef moddef = {PyModuleDef_HEAD_INIT, "_kernel", "Compiled MPSMC closed-form tick.", -1, NULL};
+static struct PyModuleDef moddef = {PyModuleDef_HEAD_INIT, "_kernel", "Compiled MPSMC closed-form tick.", -1, NULL, NULL, NULL, NULL, NULL};
 
 PyMODINIT_FUNC PyInit__kernel(void) {
     /* dgesdd from scipy.linalg.cython_lapack (the LAPACK that scipy.linalg.lapack.dgesdd wraps) */
