@@ -45,7 +45,7 @@ Q0 = np.array([0, -np.pi / 4, 0, -3 * np.pi / 4, 0, np.pi / 2, np.pi / 4])
 
 
 def _panda_pair(kernel_b: str = "native", *, effort_scale: float = 1.0, friction: bool = True, law: str = "unit_vector",
-                delay: int = 0):
+                delay: int = 0, sliding: bool = True, clip: bool = True):
     """Two identical 7-DoF controllers (numpy, and ``kernel_b``), the plant and its push."""
     true = RobotModel.panda()
     est = true.perturbed(0.2, seed=3)
@@ -63,7 +63,7 @@ def _panda_pair(kernel_b: str = "native", *, effort_scale: float = 1.0, friction
         ori.set_reference(R0)
         imp.set_reference(p0 + [0.05, 0, 0], [0.01, 0, 0])
         cfg = MPSMCConfig(dt=0.002, k1=30.0, k2=200.0, smc_law=law, kernel=kernel, delay_steps=delay,
-                          predict_delay=delay > 0)
+                          predict_delay=delay > 0, sliding=sliding, clip_torque=clip)
         eff = effort_scale * est.effort
         ctrls.append(MPSMC(est, cfg, [imp, [ori, jv]],
                            [TorqueLimit(-eff, eff, 7), JointPositionLimit(est.lower, est.upper, horizon=0.2)],
@@ -111,6 +111,12 @@ def test_native_tick_equals_numpy_tick(law: str) -> None:
 def test_native_without_friction_estimate_and_with_delay_prediction() -> None:
     ctrls, plant, push = _panda_pair(friction=False, delay=2)
     _run_pair(ctrls, plant, push, 300)
+
+
+def test_native_without_sliding_mode_and_without_clipping() -> None:
+    ctrls, plant, push = _panda_pair(sliding=False, clip=False)
+    _run_pair(ctrls, plant, push, 200)
+    assert not np.any(ctrls[1]._sta.integral)
 
 
 def test_limit_ticks_run_the_numpy_cascade() -> None:
