@@ -35,7 +35,8 @@ occlusion rows; false shows what they do), ``t_b`` [s], ``feature_noise`` ρ_p [
 mode, false in the render mode: the servo's clearance rows of the camera and the tool
 from the occluder, :mod:`~teleop.common.vision.servo`; fed the PnP estimate they
 misfire, see README), ``occluder_quadrant`` ("auto" | "tl" | "tr" | "bl" |
-"br": where S_O pushes the occluder's centroid), ``goal_radius`` [m] (reached when the
+"br": where S_O pushes the occluder's centroid; "auto", the default: the free quadrant on
+the table's side of the image, :meth:`DualArmSlave._table_quadrant`), ``goal_radius`` [m] (reached when the
 tool is this close to the goal's top), ``solver``, ``operator`` ("script" | "image", below).
 
 The simulated operator, ``operator``: ``"script"`` (default) maps the master's scripted
@@ -87,6 +88,7 @@ VISION_FIELDS: dict[str, str] = {
     "occluder_n": "integer",     # how many of them are distinct
     "p_t_ref": "array",
     "p_g_ref": "array",
+    "p_o_ref": "array",          # S_O's reference for the occluder's centroid (its free quadrant) [px]
     "occlusion_active": "boolean",
     "fov_active": "boolean",
     "hidden_tool": "boolean",    # mj_ray: the occluder hides the tool point
@@ -257,6 +259,9 @@ class DualArmSlave(SlaveStation):
         #: the next 20 Hz frame instant's index
         self._slot = 0
         self._gains0 = gains
+        #: the quadrant S_O pushes the occluder to, and its reference [px] (_o_ref)
+        self._o_quadrant: str | None = None
+        self._p_o_ref = np.array([w / 2.0, h / 2.0])
         self.trackers = None
         self.worker = None
         if self.mode == "render":
@@ -286,18 +291,57 @@ class DualArmSlave(SlaveStation):
         P = self.path
         return np.array([np.interp(t, P[:, 0], P[:, i]) for i in (1, 2, 3)])
 
-    def _o_ref(self) -> np.ndarray:
+    def _o_ref(self, k: Mapping[str, np.ndarray]) -> np.ndarray:
+        """S_O's reference for the occluder's centroid (Sec. 5.4.4): a quadrant free of the
+        tool's and the goal's references (Fig. 5.5), the named one or, ``"auto"``, the one
+        the camera can reach (:meth:`_table_quadrant`), chosen at S_O's first tick and held
+        while the episode lasts (the camera's turn can bring world down's image onto the
+        diagonal between the two free quadrants, where a choice made every tick would
+        flip between them)."""
         w, h = self.cam.width, self.cam.height
         lo, hi = np.array([32.0 + 80.0, 24.0 + 60.0]), np.array([w - 32.0 - 80.0, h - 24.0 - 60.0])
         corners = {"tl": np.array([lo[0], lo[1]]), "tr": np.array([hi[0], lo[1]]),
                    "bl": np.array([lo[0], hi[1]]), "br": np.array([hi[0], hi[1]])}
         if self.quadrant != "auto":
             return corners[self.quadrant]
-        # the two quadrants free of the tool's and the goal's references; the nearer one
-        used = {("r" if p[0] > w / 2 else "l", "b" if p[1] > h / 2 else "t") for p in (self.p_t_ref, self.p_g_ref)}
-        free = [c for n, c in corners.items() if (n[1], n[0]) not in used]
-        p_o = self._last.p_o if self._last is not None else np.array([w / 2, h / 2])
-        return min(free, key=lambda c: float(np.linalg.norm(c - p_o)))
+        if self.fsm.state != "S_O":
+            self._o_quadrant = None
+        elif self._o_quadrant is None:
+            self._o_quadrant = self._table_quadrant(k)
+        return corners[self._o_quadrant or self._table_quadrant(k)]
+
+    def _free_quadrants(self) -> list[str]:
+        """The two quadrants (of "tl", "tr", "bl", "br") holding neither the tool's nor the goal's reference."""
+        w, h = self.cam.width, self.cam.height
+        used = {("b" if p[1] > h / 2 else "t") + ("r" if p[0] > w / 2 else "l") for p in (self.p_t_ref, self.p_g_ref)}
+        return [q for q in ("tl", "tr", "bl", "br") if q not in used]
+
+    def _table_quadrant(self, k: Mapping[str, np.ndarray]) -> str:
+        """The free quadrant the occluder can be pushed to: the one on the side of the image
+        where the table (world down, −z) lies.
+
+        Sec. 5.4.4: "either of the remaining free quadrants is a possible choice. Instead,
+        if the camera motion is restricted in one way (e.g. by a table), the positioning is
+        naturally forced to the remaining region"; Sec. 5.5: the occluder pushed to the
+        lower right, "pushing [it] in the upper left corner would [...] have collided with
+        the table" (A, B), to the top right with the camera upside down (C). With p_t and
+        p_g held still (5.38a) the occluder, nearer to the camera than they are, moves in
+        the image against the camera's translation (parallax), so sending it towards the
+        image of world down takes the camera up, away from the table, and above the object
+        as the thesis's camera goes ("one upward", Sec. 5.5). The direction is world down's
+        in the image plane (its x_c, y_c components: the camera's tilt, at the principal
+        point); under 0.1 (a camera looking within ~6 deg of straight down) neither side is
+        forced and the free quadrant nearer the occluder is taken.
+        """
+        w, h = self.cam.width, self.cam.height
+        free = self._free_quadrants()
+        centre = np.array([w / 2.0, h / 2.0])
+        p_o = self._last.p_o if self._last is not None else centre
+        down = (k["R_c"].T @ np.array([0.0, 0.0, -1.0]))[:2]    # world down, image plane
+        sign = {"tl": (-1, -1), "tr": (1, -1), "bl": (-1, 1), "br": (1, 1)}
+        if float(np.linalg.norm(down)) >= 0.1:
+            return max(free, key=lambda q: float(np.dot(sign[q], down)))
+        return min(free, key=lambda q: float(np.linalg.norm(centre + np.array(sign[q]) * centre / 2 - p_o)))
 
     def _image_operator(self, speed: float, k: Mapping[str, np.ndarray], goal_v: np.ndarray) -> np.ndarray:
         """The tool velocity [m/s, camera frame] a person steering by the image asks for
@@ -394,6 +438,7 @@ class DualArmSlave(SlaveStation):
         if tele and self.operator == "image":
             self.v_m_c = self._image_operator(float(np.linalg.norm(self.v_m_c)), k, goal_v)
         v_tele = k["R_c"] @ self.v_m_c
+        self._p_o_ref = self._o_ref(k)
         noise = None
         if self.noise > 0 and self.trackers is None:
             noise = self.rng.uniform(-self.noise, self.noise, (1 + 8 + 8, 2))
@@ -401,7 +446,7 @@ class DualArmSlave(SlaveStation):
                         goal=goal_v, occluder=occ_v,
                         q=self.scene.q_ref, qd=self.qd, q_lower=self.scene.lower, q_upper=self.scene.upper,
                         q0=self.q0, v_tele=v_tele, R0_c=self.R0, p_t_ref=self.p_t_ref, p_g_ref=self.p_g_ref,
-                        p_o_ref=self._o_ref(), noise_px=noise)
+                        p_o_ref=self._p_o_ref, noise_px=noise)
         if self.trackers is not None:
             self._robust_bounds(t)
         out = self.servo.step(self.fsm.state, x)
@@ -515,7 +560,7 @@ class DualArmSlave(SlaveStation):
             "a_o": 0.0 if out is None else out.a_o,
             "occluder": np.zeros(16) if out is None else _pad8(out.occluder_poly),
             "occluder_n": 0 if out is None else len(out.occluder_poly),
-            "p_t_ref": self.p_t_ref, "p_g_ref": self.p_g_ref,
+            "p_t_ref": self.p_t_ref, "p_g_ref": self.p_g_ref, "p_o_ref": self._p_o_ref,
             "occlusion_active": bool(out is not None and out.occlusion_active),
             "fov_active": bool(out is not None and out.fov_active),
             "hidden_tool": sc.hidden(k["o_c"], k["p_tool"]), "hidden_goal": sc.hidden(k["o_c"], goal_top),

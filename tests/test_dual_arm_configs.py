@@ -1,7 +1,10 @@
 """Configurations A, B and C of the thesis (Figs. 5.10-5.12) in lockstep, and the
 closed-loop simulated operator over feature-noise seeds: no occluded frame (mj_ray
 judge), no FoV violation, the goal reached; without the occlusion rows the same
-operator gets the tool hidden (the rows are doing the work)."""
+operator gets the tool hidden (the rows are doing the work). S_O pushes the occluder to
+the free quadrant on the table's side of the image (``occluder_quadrant = "auto"``):
+A upright (lower left here, the mirror image of the thesis's lower right), B sideways
+(lower right) and C upside down (upper right, faster), as in the thesis."""
 
 from __future__ import annotations
 
@@ -16,6 +19,10 @@ from teleop.summary import vision_summary
 
 SCEN = Path(__file__).resolve().parents[1] / "deploy" / "scenarios"
 CONFIGS = {"A": "sec5_5_config_a.toml", "B": "sec5_5_config_b.toml", "C": "sec5_5_config_c.toml"}
+#: the free quadrant on the table's side (image signs of u − 320, v − 240); the thesis's:
+#: A lower right (its tool in the upper right; here the upright camera sees the tool arm
+#: on the left, the mirror image), B lower right, C upper right
+QUADRANT = {"A": (-1, 1), "B": (1, 1), "C": (1, -1)}
 
 
 def _run(path: Path, extra: list[str]) -> tuple[dict, dict]:
@@ -25,31 +32,93 @@ def _run(path: Path, extra: list[str]) -> tuple[dict, dict]:
     return vision_summary(cols)["vision"], cols["/vision"]
 
 
-@pytest.fixture(scope="module", params=sorted(CONFIGS))
-def config(request):
-    name = request.param
-    path = SCEN / CONFIGS[name]
-    on = _run(path, [])
-    # without the rows: only as long as it takes the operator to bring the tool behind
-    t_first = float(on[1]["t"][np.argmax(on[1]["occlusion_active"])])
-    off = _run(path, ["slave.options.occlusion=false", f"scenario.duration={t_first + 2.5:.2f}"])
-    return name, on, off
+@pytest.fixture(scope="module")
+def runs():
+    out = {}
+    for name in sorted(CONFIGS):
+        path = SCEN / CONFIGS[name]
+        on = _run(path, [])
+        # without the rows: only as long as it takes the operator to bring the tool behind
+        t_first = float(on[1]["t"][np.argmax(on[1]["occlusion_active"])])
+        off = _run(path, ["slave.options.occlusion=false", f"scenario.duration={t_first + 2.5:.2f}"])
+        out[name] = (on, off)
+    return out
 
 
-def test_config_is_occlusion_free_and_reaches_the_goal(config):
-    name, (v, vis), _ = config
+def _first_s_o(vis: dict) -> np.ndarray:
+    """Indices of the ticks of the first S_O episode."""
+    so = np.array([s == "S_O" for s in vis["state"]])
+    i0 = int(np.argmax(so))
+    n = int(np.argmin(so[i0:])) if not so[i0:].all() else len(so) - i0
+    return np.arange(i0, i0 + n)
+
+
+@pytest.mark.parametrize("name", sorted(CONFIGS))
+def test_config_is_occlusion_free_and_reaches_the_goal(runs, name):
+    (v, vis), _ = runs[name]
     assert v["occluded_frames"] == 0, name
     assert v["fov_violations"] == 0, name
     assert v["goal_reached"], name
-    # an occlusion row bound, S_O moved the camera, the reach ended in S_C
-    assert v["states_visited"][:3] == ["S_S", "S_A", "S_O"] and v["states_visited"][-1] == "S_C", name
+    # an occlusion row bound, S_O moved the camera, back to the approach, the reach ended in S_C
+    assert v["states_visited"] == ["S_S", "S_A", "S_O", "S_A", "S_C"], name
     assert vis["occlusion_active"].any(), name
 
 
-def test_config_without_the_rows_gets_the_tool_hidden(config):
-    name, _, (v, _) = config
+@pytest.mark.parametrize("name", sorted(CONFIGS))
+def test_s_o_pushes_the_occluder_to_the_table_side_quadrant(runs, name):
+    """The reference of S_O (its ``auto`` quadrant) is the table side's free quadrant all
+    through the episode, and the occluder's centroid moves towards it (both image axes)."""
+    (_, vis), _ = runs[name]
+    idx = _first_s_o(vis)
+    sign = np.array(QUADRANT[name])
+    centre = np.array([320.0, 240.0])
+    assert np.all(np.sign(vis["p_o_ref"][idx[1:]] - centre) == sign), name  # (row 0: chosen the tick before)
+    move = vis["p_o"][idx[-1]] - vis["p_o"][idx[0]]
+    assert np.all(sign * move > 10.0), (name, move)
+    # the free quadrant: neither the tool's nor the goal's reference is in it
+    for ref in ("p_t_ref", "p_g_ref"):
+        assert not np.all(np.sign(vis[ref][0] - centre) == sign), (name, ref)
+
+
+def test_the_closer_upside_down_camera_moves_the_occluder_faster(runs):
+    """Fig. 5.12: "Since the camera is closer to the object, the movement is faster": the
+    occluder's mean image speed over the first S_O (measured 28 px/s in A, 73 in B, 86 in C)."""
+    speed = {}
+    for name, ((_, vis), _) in runs.items():
+        idx = _first_s_o(vis)
+        dt = float(vis["t"][idx[-1]] - vis["t"][idx[0]])
+        speed[name] = float(np.linalg.norm(vis["p_o"][idx[-1]] - vis["p_o"][idx[0]])) / dt
+    assert speed["C"] > max(speed["A"], speed["B"]), speed
+
+
+@pytest.mark.parametrize("name", sorted(CONFIGS))
+def test_config_without_the_rows_gets_the_tool_hidden(runs, name):
+    _, (v, _) = runs[name]
     assert v["occluded_frames"] > 0, name
     assert "S_O" not in v["states_visited"], name
+
+
+def test_table_quadrant_follows_world_down_in_the_image():
+    """The ``auto`` rule on a hand-made camera: looking along world x, upright (image down
+    = world down) it picks the lower free quadrant, upside down the upper one, sideways the
+    one on world down's side; looking straight down neither side is forced (the nearer)."""
+    from teleop.slave.dual_arm import DualArmSlave
+
+    s = DualArmSlave(load_scenario(SCEN / CONFIGS["A"], []))
+    z = np.array([1.0, 0.0, 0.0])
+    upright = np.column_stack([np.array([0.0, -1.0, 0.0]), np.array([0.0, 0.0, -1.0]), z])
+    flip = np.diag([-1.0, -1.0, 1.0])
+    side = np.column_stack([np.array([0.0, 0.0, -1.0]), np.array([0.0, 1.0, 0.0]), z])   # world down = image right
+    s._last = None
+    for (t_ref, g_ref), cases in ((((528.0, 84.0), (208.0, 324.0)), ((upright, "br"), (upright @ flip, "tl"), (side, "br"))),
+                                  (((112.0, 84.0), (432.0, 324.0)), ((upright, "bl"), (upright @ flip, "tr"), (side, "tr")))):
+        s.p_t_ref, s.p_g_ref = np.array(t_ref), np.array(g_ref)
+        for R, want in cases:
+            assert s._table_quadrant({"R_c": R}) == want, (t_ref, want)
+    down = np.column_stack([np.array([1.0, 0.0, 0.0]), np.array([0.0, -1.0, 0.0]), np.array([0.0, 0.0, -1.0])])
+    from types import SimpleNamespace
+    s._last = SimpleNamespace(p_o=np.array([600.0, 100.0]))
+    assert s._table_quadrant({"R_c": down}) == "tr"
 
 
 @pytest.mark.parametrize("seed", [2, 3])
@@ -68,6 +137,7 @@ def test_nominal_reach_with_the_image_operator_is_robust_to_the_seed(seed):
     ("slave.options.approach_slowdown=0", "slave.options.approach_slowdown"),
     ("slave.options.clearance=2", "slave.options.clearance"),
     ("slave.options.camera.worker=1", "slave.options.camera.worker"),
+    ('slave.options.occluder_quadrant="up"', "slave.options.occluder_quadrant"),
 ])
 def test_bad_new_options_name_their_key(override, key):
     from teleop.common.errors import ConfigError
