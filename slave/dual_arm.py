@@ -262,6 +262,9 @@ class DualArmSlave(SlaveStation):
         #: the quadrant S_O pushes the occluder to, and its reference [px] (_o_ref)
         self._o_quadrant: str | None = None
         self._p_o_ref = np.array([w / 2.0, h / 2.0])
+        #: the occluder's last measured pose (time, vertices) and its velocity estimate
+        self._occ_prev: tuple[float, np.ndarray] | None = None
+        self._occ_vel = np.zeros((8, 3))
         self.trackers = None
         self.worker = None
         if self.mode == "render":
@@ -439,6 +442,9 @@ class DualArmSlave(SlaveStation):
             self.v_m_c = self._image_operator(float(np.linalg.norm(self.v_m_c)), k, goal_v)
         v_tele = k["R_c"] @ self.v_m_c
         self._p_o_ref = self._o_ref(k)
+        # render mode: none (the poses' frame-to-frame change is mostly their PnP error,
+        # which ρ_v holds already as ε/T; fed to S_O's exit it kept S_O from ending)
+        occ_vel = self._occluder_velocity(t, occ_v) if self.trackers is None else None
         noise = None
         if self.noise > 0 and self.trackers is None:
             noise = self.rng.uniform(-self.noise, self.noise, (1 + 8 + 8, 2))
@@ -446,7 +452,8 @@ class DualArmSlave(SlaveStation):
                         goal=goal_v, occluder=occ_v,
                         q=self.scene.q_ref, qd=self.qd, q_lower=self.scene.lower, q_upper=self.scene.upper,
                         q0=self.q0, v_tele=v_tele, R0_c=self.R0, p_t_ref=self.p_t_ref, p_g_ref=self.p_g_ref,
-                        p_o_ref=self._p_o_ref, noise_px=noise)
+                        p_o_ref=self._p_o_ref, noise_px=noise,
+                        occluder_velocity=occ_vel)
         if self.trackers is not None:
             self._robust_bounds(t)
         out = self.servo.step(self.fsm.state, x)
@@ -496,6 +503,18 @@ class DualArmSlave(SlaveStation):
     def _new_measurement(self, t: float, boxes: tuple[np.ndarray, np.ndarray], seen: tuple[bool, bool]) -> None:
         """Takes a frame's measurement (render mode)."""
         self._boxes, self._seen = boxes, seen
+
+    def _occluder_velocity(self, t: float, occ_v: np.ndarray) -> np.ndarray:
+        """The occluder's own velocity (per vertex, world [m/s]) from its two latest pose
+        measurements (the geometric mode's, every tick). S_O's exit reads it
+        (:class:`~teleop.common.vision.servo_fsm.FsmInputs`)."""
+        prev = self._occ_prev
+        if prev is None:
+            self._occ_vel = np.zeros_like(occ_v)
+        elif t > prev[0]:
+            self._occ_vel = (occ_v - prev[1]) / (t - prev[0])
+        self._occ_prev = (t, occ_v.copy())
+        return self._occ_vel
 
     def _robust_bounds(self, t: float) -> None:
         """ρ_v and ρ_p of the robust occlusion rows (5.19) in the render mode, from its

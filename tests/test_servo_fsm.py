@@ -80,3 +80,35 @@ def test_occlusion_exit_waits_for_the_dwell():
     assert fsm.step(0.3, _x()) == "S_O"
     assert fsm.step(0.45, _x()) == "S_O"
     assert fsm.step(0.5, _x()) == "S_A"                          # clear for 0.2 s
+
+
+def test_occlusion_exit_waits_outside_the_error_band():
+    """(5.39) with the robust rows' band: S_O is not left while the tool point (or the goal
+    centroid) is within ρ_p + t_b (ρ_v + v_o) of the occluder's silhouette, where its row
+    at rest could bind on the bounded error alone; it is left once it is beyond."""
+    fsm = ServoFsm(FsmParams(exit_dwell=0.0), state="S_A")
+    assert fsm.step(0.0, _x(occlusion_active=True)) == "S_O"
+    assert fsm.step(0.1, _x(occluder_distance=30.0, exit_distance=49.0)) == "S_O"   # clear, but in the band
+    assert fsm.step(0.2, _x(occluder_distance=48.9, exit_distance=49.0)) == "S_O"
+    assert fsm.step(0.3, _x(occluder_distance=49.0, exit_distance=49.0)) == "S_A"
+    # the band's default (no occluder in front of either point): no check
+    fsm2 = ServoFsm(FsmParams(exit_dwell=0.0), state="S_O")
+    assert fsm2.step(0.0, _x()) == "S_A"
+
+
+def test_exit_band_is_the_robust_rows_at_rest_boundary():
+    """The band's edge d* = ρ_p + t_b (ρ_v + v_o) is where the robust row (5.19) of a point at
+    rest beside an occluder edge moving towards it at v_o turns from satisfied to violated."""
+    from teleop.common.vision.occlusion import edge_row, polygon_distance
+
+    rho_p, rho_v, t_b, v_o = 7.0, 140.0, 0.3, 25.0
+    d_star = rho_p + t_b * (rho_v + v_o)
+    P0 = np.zeros((2, 1))
+    for d, ok in ((d_star + 0.5, True), (d_star - 0.5, False)):
+        p_t = np.array([0.0, 0.0])
+        a, b = np.array([-50.0, d]), np.array([50.0, d])         # the edge, d above p_t
+        drift = np.array([0.0, -v_o])                             # moving towards it
+        r = edge_row(p_t, P0, a, P0, b, P0, np.zeros(1), t_b, rho_p, rho_v, drift_a=drift, drift_b=drift)
+        assert (r.value >= 0.0) == ok, (d, r.value)
+        assert polygon_distance(p_t, np.array([a, b, b + [0, 40.0], a + [0, 40.0]])) == pytest.approx(d)
+    assert polygon_distance(np.array([0.0, 60.0]), np.array([[-50.0, 50.0], [50.0, 50.0], [50, 90.0], [-50, 90.0]])) == 0.0

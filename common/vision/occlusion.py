@@ -39,7 +39,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["EdgeRow", "edge_row", "gronwall_row", "inside_convex", "occlusion_rows", "segment_crosses_polygon"]
+__all__ = ["EdgeRow", "edge_row", "gronwall_row", "inside_convex", "occlusion_rows", "polygon_distance",
+           "segment_crosses_polygon"]
 
 
 @dataclass(frozen=True)
@@ -182,6 +183,19 @@ def inside_convex(p: np.ndarray, poly: np.ndarray, margin: float = 0.0) -> bool:
     ln = np.linalg.norm(e, axis=1)
     dist = cr / np.where(ln > 0, ln, 1.0)
     return bool(np.all(dist > margin) or np.all(dist < -margin))
+
+
+def polygon_distance(p: np.ndarray, poly: np.ndarray) -> float:
+    """Image distance [px] from p to the convex polygon (0 inside it): the nearest point of
+    its edges, min over s of |p_s − p| (5.7)."""
+    poly = np.asarray(poly, float)
+    if len(poly) >= 3 and inside_convex(p, poly):
+        return 0.0
+    a = poly
+    d = np.roll(poly, -1, axis=0) - a
+    dd = np.einsum("ij,ij->i", d, d)
+    s = np.clip(np.einsum("ij,ij->i", np.asarray(p, float) - a, d) / np.where(dd > 0, dd, 1.0), 0.0, 1.0)
+    return float(np.min(np.linalg.norm(a + s[:, None] * d - p, axis=1)))
 
 
 def segment_crosses_polygon(p0: np.ndarray, p1: np.ndarray, poly: np.ndarray) -> bool:

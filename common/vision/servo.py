@@ -28,6 +28,11 @@ occluder (its estimated corners' bounding box grown by ``clearance_camera`` /
 box's nearest point, and every occluder corner within ``front_radius`` of the optical
 axis at a depth Z >= ``z_front`` in front of the camera; without them the camera, zooming in beside a tall occluder, ends on it or
 below its top (a silhouette filling the image, an infeasible QP).
+
+For S_O's exit (5.39) the output's :class:`~.servo_fsm.FsmInputs` carry the image distance
+of the tool point and the goal centroid to the occluder's silhouette and the band
+ρ_p + t_b (ρ_v + v_o) within which the robust row of a point at rest binds (v_o: the
+occluder's own image speed from ``ServoInputs.occluder_velocity``, its measured motion).
 """
 
 from __future__ import annotations
@@ -38,8 +43,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .camera import PinholeCamera
-from .features import camera_jacobian, clip_polygon, convex_hull, polygon_features, tool_point_features, world_point_features
-from .occlusion import EdgeRow, occlusion_rows, segment_crosses_polygon
+from .features import (camera_jacobian, clip_polygon, convex_hull, pixel_interaction, polygon_features,
+                       tool_point_features, world_point_features)
+from .occlusion import EdgeRow, occlusion_rows, polygon_distance, segment_crosses_polygon
 from .servo_fsm import STATE_TASKS, FsmInputs, FsmParams
 
 __all__ = ["ServoGains", "ServoInputs", "ServoOutput", "VisualServo"]
@@ -103,6 +109,9 @@ class ServoInputs:
     p_o_ref: np.ndarray = field(default_factory=lambda: np.array([432.0, 84.0]))
     a_g_ref: float = 16500.0
     noise_px: np.ndarray | None = None  # measurement noise added to all features (m+k+1, 2), or None
+    #: the occluder's own velocity (world, per vertex (k, 3) [m/s]) from successive
+    #: measurements of its pose, or None (unknown: taken as zero); only S_O's exit reads it
+    occluder_velocity: np.ndarray | None = None
 
 
 @dataclass
@@ -219,13 +228,17 @@ class VisualServo:
                 G.append(-Pm[k]); h.append(g.k_fov * (pt[k] - lo[k])); kinds.append("fov")
                 G.append(Pm[k]); h.append(g.k_fov * (hi[k] - pt[k])); kinds.append("fov")
         occ_rows: list[EdgeRow] = []
-        if g.occlusion and occ_in_view and "occlusion" in STATE_TASKS[state]["constraints"]:
+        occ_dist = math.inf
+        if occ_in_view:
             z_occ = float(Zo[front].min())
             z_t = float((x.p_tool - x.o_c) @ x.R_c[:, 2])
-            if z_occ < z_t:
-                occ_rows += occlusion_rows(p_t, P_t, poly, Ppoly, x.qd, g.t_b, g.noise, g.rate_noise)
-            if z_occ < float(Zg.mean()):
-                occ_rows += occlusion_rows(c_g, Pc_g, poly, Ppoly, x.qd, g.t_b, g.noise, g.rate_noise)
+            rows_on = g.occlusion and "occlusion" in STATE_TASKS[state]["constraints"]
+            for pt, Pm, behind in ((p_t, P_t, z_occ < z_t), (c_g, Pc_g, z_occ < float(Zg.mean()))):
+                if not behind:
+                    continue
+                occ_dist = min(occ_dist, polygon_distance(pt, poly))
+                if rows_on:
+                    occ_rows += occlusion_rows(pt, Pm, poly, Ppoly, x.qd, g.t_b, g.noise, g.rate_noise)
         for r in occ_rows:
             G.append(-r.A); h.append(-r.b); kinds.append("occ")
         lo_b, hi_b = x.occluder.min(axis=0), x.occluder.max(axis=0)
@@ -282,8 +295,16 @@ class VisualServo:
             if occ_rows:
                 min_occ = float(min(r.value for r in occ_rows))
         clear = not occ_in_view or not segment_crosses_polygon(p_t, c_g, poly)
+        # the occluder's own image speed (its silhouette's fastest corner, camera still):
+        # ṗ_i = −L_v,i R_cᵀ V_i
+        v_own = 0.0
+        if x.occluder_velocity is not None and occ_in_view:
+            Lv = pixel_interaction(cam, (x.occluder[ho] - x.o_c) @ x.R_c)[:, :, :3]
+            own = -np.einsum("kij,kj->ki", Lv, np.asarray(x.occluder_velocity, float)[ho] @ x.R_c)
+            v_own = float(np.linalg.norm(own, axis=1).max())
         fin = FsmInputs(e_t=float(np.linalg.norm(e_t)), e_g_com=float(np.linalg.norm(e_g)), a_g=float(a_g),
-                        a_o=float(a_o), fov_active=fov_active, occlusion_active=occ_active, path_clear=clear)
+                        a_o=float(a_o), fov_active=fov_active, occlusion_active=occ_active, path_clear=clear,
+                        occluder_distance=occ_dist, exit_distance=g.noise + g.t_b * (g.rate_noise + v_own))
         return ServoOutput(qd=np.asarray(sol, float), status=status, p_t=p_t, p_g=c_g, a_g=float(a_g), p_o=c_o,
                            a_o=float(a_o), occluder_poly=poly, occlusion_active=occ_active, fov_active=fov_active,
                            path_clear=clear, min_occlusion_value=min_occ, fsm_inputs=fin, binding=bound)

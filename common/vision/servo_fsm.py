@@ -8,7 +8,9 @@ States: ``S_S`` setup (5.31), ``S_A`` approach (5.33), ``S_C`` conclusion (5.35)
 * S_C → S_S (5.36): a FoV constraint is active;
 * S_A → S_O, S_C → S_O (5.37): an occlusion constraint is active;
 * S_O → S_A / S_C (5.39): a straight image path from p_t to p_g exists, a_o < a_o,thr,
-  no occlusion constraint is active (all for ``exit_dwell`` s, see :class:`FsmParams`),
+  no occlusion constraint is active, and none would bind again at once (the tool point
+  and the goal centroid beyond the band ``exit_distance`` of :class:`FsmInputs` around
+  the occluder's silhouette); all for ``exit_dwell`` s, see :class:`FsmParams`,
   and a_g < a_g,thr (→ S_A) or >= (→ S_C) (the
   printed (5.39) is cut after its S_A branch; the S_C branch is its complement in a_g,
   as the text before it says "depending on the goal area").
@@ -76,6 +78,16 @@ class FsmInputs:
     fov_active: bool          # a tool or goal FoV row binds
     occlusion_active: bool    # an occlusion row binds
     path_clear: bool          # a straight image path p_t → p_g misses the occluder
+    #: image distance [px] from p_t and p_g,com (those the occluder is in front of) to its
+    #: silhouette, the smaller; inf when none is
+    occluder_distance: float = float("inf")
+    #: ρ_p + t_b (ρ_v + v_o) [px]: within it the robust row (5.19) of a point held still in
+    #: the image (S_A's regulation) binds on the bounded error and the occluder's own
+    #: image speed v_o (measured from successive poses) alone: the row
+    #: (d − ρ_p)² − t_b (d − ρ_p)(v_o + ρ_v) >= 0 holds iff d >= ρ_p + t_b (ρ_v + v_o). S_O is
+    #: not left inside it: a hysteresis between (5.37)'s entry (a row binds) and (5.39)'s
+    #: exit derived from the bounds, not tuned (0: no such check)
+    exit_distance: float = 0.0
 
 
 @dataclass
@@ -101,14 +113,24 @@ class ServoFsm:
         if s == "S_C":
             return "S_S" if x.fov_active else s
         # S_O
-        if x.path_clear and x.a_o < p.a_o_thr and not x.occlusion_active:
+        if self.exit_ready(x):
             if self._clear_since is None:
                 self._clear_since = t
             if t - self._clear_since >= p.exit_dwell - 1e-9:
-                return "S_A" if x.a_g < p.a_g_thr else "S_C"
+                return self.exit_target(x)
         else:
             self._clear_since = None
         return s
+
+    def exit_ready(self, x: FsmInputs) -> bool:
+        """(5.39): a straight path p_t → p_g, a_o < a_o,thr, no occlusion row binding, the
+        points beyond the band ``exit_distance``."""
+        return (x.path_clear and x.a_o < self.params.a_o_thr and not x.occlusion_active
+                and x.occluder_distance >= x.exit_distance)
+
+    def exit_target(self, x: FsmInputs) -> str:
+        """The state S_O leaves to, by the goal's area (5.39)."""
+        return "S_A" if x.a_g < self.params.a_g_thr else "S_C"
 
     def step(self, t: float, x: FsmInputs) -> str:
         new = self.next_state(x, t)
