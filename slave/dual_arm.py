@@ -31,10 +31,9 @@ optical axis: 90 = sideways, Fig. 5.11; 180 = upside down, Fig. 5.12), ``camera_
 ``camera`` {width, height, focal, noise, mode}, ``occlusion`` (bool, default true: the
 occlusion rows; false shows what they do), ``t_b`` [s], ``feature_noise`` ρ_p [px],
 ``rate_noise`` ρ_v [px/s] (5.19; the render mode adds its measurement model's terms, ``detector_error``
-ε [px], :meth:`DualArmSlave._robust_bounds`), ``clearance`` (bool, default true in the geometric
-mode, false in the render mode: the servo's clearance rows of the camera and the tool
-from the occluder, :mod:`~teleop.common.vision.servo`; fed the PnP estimate they
-misfire, see README), ``occluder_quadrant`` ("auto" | "tl" | "tr" | "bl" |
+ε [px], :meth:`DualArmSlave._robust_bounds`), ``clearance`` (bool, default true: the servo's
+clearance rows of the camera and the tool from the occluder, :mod:`~teleop.common.vision.servo`;
+in the render mode from the PnP estimate, grown by its error bound, :meth:`DualArmSlave._robust_bounds`), ``occluder_quadrant`` ("auto" | "tl" | "tr" | "bl" |
 "br": where S_O pushes the occluder's centroid; "auto", the default: the free quadrant on
 the table's side of the image, :meth:`DualArmSlave._table_quadrant`), ``goal_radius`` [m] (reached when the
 tool is this close to the goal's top), ``solver``, ``operator`` ("script" | "image", below).
@@ -215,7 +214,7 @@ class DualArmSlave(SlaveStation):
 
             prepare_offscreen_gl(True)
         self.cam = PinholeCamera(w, h, f, f, w / 2.0, h / 2.0)
-        clearance = o.get("clearance", self.mode == "geometric")
+        clearance = o.get("clearance", True)
         if not isinstance(clearance, bool):
             raise ConfigError(f"{key}.clearance", f"must be true or false, got {clearance!r}")
         occlusion = o.get("occlusion", True)
@@ -455,7 +454,7 @@ class DualArmSlave(SlaveStation):
                         p_o_ref=self._p_o_ref, noise_px=noise,
                         occluder_velocity=occ_vel)
         if self.trackers is not None:
-            self._robust_bounds(t)
+            self._robust_bounds(t, k, occ_v)
         out = self.servo.step(self.fsm.state, x)
         self._last = out
         self.fsm.step(t, out.fsm_inputs)
@@ -516,7 +515,7 @@ class DualArmSlave(SlaveStation):
         self._occ_prev = (t, occ_v.copy())
         return self._occ_vel
 
-    def _robust_bounds(self, t: float) -> None:
+    def _robust_bounds(self, t: float, k: Mapping[str, np.ndarray], occ_v: np.ndarray) -> None:
         """ρ_v and ρ_p of the robust occlusion rows (5.19) in the render mode, from its
         measurement model instead of a hand-set bound.
 
@@ -546,14 +545,22 @@ class DualArmSlave(SlaveStation):
         40 at p90, 156 at p99, 594 at most; while the occluder moves (3.2-5.2 s) 53.5 at
         p90 and 137 at most. So ε / T = 80 px/s covers the error rate to between p90 and
         p99, not its largest frames: a bound on the typical detector, not a worst case.
+        The clearance rows (servo module docstring) keep the camera and the tool off the
+        estimated box: the estimate's corners are off by up to ε in the image, ε Z / f in
+        the world at depth Z, so both clearances grow by ε Z_max / f (Z_max the farthest
+        estimated corner's depth, f the focal length): 1.6-4 mm at 0.2-0.5 m.
         The QP is otherwise unchanged; ``_new_measurement`` only takes the frame.
         """
         from dataclasses import replace
 
         g0 = self._gains0
         age = max(0.0, t - self.frame_t)
+        z_max = float(np.max((occ_v - k["o_c"]) @ k["R_c"][:, 2]))
+        inflate = self.detector_error * max(z_max, 0.0) / self.cam.fu
         self.servo.g = replace(g0, rate_noise=g0.rate_noise + self.detector_error / FRAME_PERIOD,
-                               noise=g0.noise + self.detector_error + g0.rate_noise * age)
+                               noise=g0.noise + self.detector_error + g0.rate_noise * age,
+                               clearance_camera=g0.clearance_camera + inflate,
+                               clearance_tool=g0.clearance_tool + inflate)
 
     def close(self) -> None:
         if self.worker is not None:

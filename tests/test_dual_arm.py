@@ -31,8 +31,8 @@ def _run(extra, path=SCEN, duration=DURATION):
 
 @pytest.fixture(scope="module")
 def runs():
-    # the nominal reach in full (18 s); without the rows only until the tool is hidden
-    return {"on": _run([], duration="18.0"), "off": _run(["slave.options.occlusion=false"])}
+    # the nominal reach to the goal (reached at ~12.4 s); without the rows only until the tool is hidden
+    return {"on": _run([], duration="13.5"), "off": _run(["slave.options.occlusion=false"])}
 
 
 def test_nominal_reach_is_occlusion_free_and_reaches_the_goal(runs):
@@ -65,7 +65,7 @@ def test_without_the_occlusion_rows_the_tool_gets_hidden(runs):
 def test_moving_occluder_is_pushed_away_from_the_tool():
     """Fig. 5.9: the occluder slides into the tool's line of sight (3.2-5.2 s, unknown to
     the controller); the robust rows (rate_noise) and S_O keep the tool in view."""
-    on, cols = _run([], MOVING, "15.0")
+    on, cols = _run([], MOVING, "12.5")            # the goal at ~11.3 s
     off, _ = _run(["slave.options.occlusion=false"], MOVING, "5.0")
     assert off["occluded_frames"] > 50          # the motion would hide the tool ...
     assert on["occluded_frames"] == 0           # ... the camera moves it away instead

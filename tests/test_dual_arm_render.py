@@ -20,7 +20,7 @@ import json, os
 from teleop.common.runtime.scenario import load_scenario
 from teleop.runner import run_inprocess
 from teleop.summary import vision_summary
-sc = load_scenario("{SCEN}", ["scenario.clock=lockstep", 'slave.options.camera.mode="render"'])
+sc = load_scenario("{SCEN}", ["scenario.clock=lockstep", "scenario.duration=13.5", 'slave.options.camera.mode="render"'])
 run = run_inprocess(sc)
 rec = run.slave.recorder
 cols = {{k: rec.columns(k) for k in rec._rows}}
@@ -30,7 +30,8 @@ print(json.dumps({{"gl": os.environ.get("MUJOCO_GL", ""), "occluded": v["occlude
                   "states": v["states_visited"], "reached": v["goal_reached"], "t_end": float(vis["t"][-1]),
                   "frames": int(vis["frame"].max()) + 1, "age_max": float(vis["vision_age_s"].max()),
                   "age_min": float(vis["vision_age_s"].min()),
-                  "occluder_seen": int(vis["occluder_seen"].sum()), "goal_missed": int((~vis["goal_seen"]).sum())}}))
+                  "occluder_seen": int(vis["occluder_seen"].sum()), "goal_missed": int((~vis["goal_seen"]).sum()),
+                  "not_ok": int(sum(1 for s in vis["status"] if s != "ok"))}}))
 """
 
 #: PnP from a prior 1.5 cm off: the goal where the scenario puts it, the occluder moved
@@ -101,6 +102,8 @@ def test_nominal_reach_in_render_mode_is_occlusion_free():
     assert r["age_min"] < 0.0041 and 0.048 <= r["age_max"] <= 0.0521
     # the occluder is measured once in view (it starts out of the image)
     assert r["occluder_seen"] > 1000 and r["goal_missed"] < 50
+    # the clearance rows on, from the PnP estimate (grown by its error bound): every QP solved as it is
+    assert r["not_ok"] == 0
 
 
 WORKER = f"""
@@ -152,6 +155,7 @@ def test_moving_occluder_in_render_mode_with_the_derived_robust_bounds():
     assert r["rate"] == [140.0, 140.0]
     assert 6.0 <= r["noise"][0] < 6.3 and 8.8 <= r["noise"][1] <= 9.2
     assert r["occluded"] == 0 and r["fov"] == 0
+    assert r["not_ok"] == 0                    # the clearance rows on, from the estimate
     assert r["states"][:3] == ["S_S", "S_A", "S_O"] and r["states"][-1] == "S_C" and r["reached"]
 
 
