@@ -226,3 +226,19 @@ def test_clip_polygon_to_the_image_keeps_area_and_centroid_jacobians():
     q, _ = clip_polygon(inside, P[:3], (0.0, 0.0), (640.0, 480.0))
     np.testing.assert_allclose(q, inside)
     assert len(clip_polygon(inside + 1000.0, P[:3], (0.0, 0.0), (640.0, 480.0))[0]) == 0
+
+
+def test_own_image_velocity_is_the_projections_rate():
+    """A world point moving at V under a still camera: −L_v R^T V against finite differences
+    of the projection (5.1)."""
+    from teleop.common.vision.features import own_image_velocity
+
+    cam = PinholeCamera(640, 480, 500.0, 500.0, 320.0, 240.0)
+    rng = np.random.default_rng(3)
+    R = Rotation.from_rotvec(rng.normal(size=3)).as_matrix()
+    o = np.array([0.1, -0.2, 0.5])
+    P = o + np.array([[0.05, -0.03, 0.4], [-0.1, 0.08, 0.25]]) @ R.T      # in front of the camera
+    V = rng.normal(size=(2, 3)) * 0.2
+    h = 1e-6
+    fd = (cam.project((P + h * V - o) @ R) - cam.project((P - h * V - o) @ R)) / (2 * h)
+    np.testing.assert_allclose(own_image_velocity(cam, R, o, P, V), fd, rtol=1e-6, atol=1e-5)

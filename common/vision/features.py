@@ -23,7 +23,7 @@ import numpy as np
 
 from .camera import PinholeCamera
 
-__all__ = ["camera_jacobian", "convex_hull", "pixel_interaction", "polygon_moments", "polygon_features",
+__all__ = ["camera_jacobian", "convex_hull", "own_image_velocity", "pixel_interaction", "polygon_moments", "polygon_features",
            "tool_point_features", "world_point_features"]
 
 
@@ -44,6 +44,15 @@ def pixel_interaction(cam: PinholeCamera, P_c: np.ndarray) -> np.ndarray:
     Lx = np.stack([-1.0 / Z, zero, x / Z, x * y, -(1.0 + x * x), y], axis=1)
     Ly = np.stack([zero, -1.0 / Z, y / Z, 1.0 + y * y, -x * y, -x], axis=1)
     return np.stack([cam.fu * Lx, cam.fv * Ly], axis=1)
+
+
+def own_image_velocity(cam: PinholeCamera, R: np.ndarray, o: np.ndarray, P_w: np.ndarray,
+                       V_w: np.ndarray) -> np.ndarray:
+    """Image velocities (m, 2) [px/s] of world points (m, 3) moving at V_w (m, 3) [m/s] seen
+    by a still camera: ṗ = −L_v R^T V (the translational columns of (5.2), the motion
+    the point's own, Sec. 5.3.1's −L_a [v_a^c 0])."""
+    L = pixel_interaction(cam, (np.atleast_2d(P_w) - o) @ R)[:, :, :3]
+    return -np.einsum("kij,kj->ki", L, np.atleast_2d(V_w) @ R)
 
 
 def world_point_features(cam: PinholeCamera, R: np.ndarray, o: np.ndarray, J_c: np.ndarray,

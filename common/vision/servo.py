@@ -43,7 +43,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .camera import PinholeCamera
-from .features import (camera_jacobian, clip_polygon, convex_hull, pixel_interaction, polygon_features,
+from .features import (camera_jacobian, clip_polygon, convex_hull, own_image_velocity, polygon_features,
                        tool_point_features, world_point_features)
 from .occlusion import EdgeRow, occlusion_rows, polygon_distance, segment_crosses_polygon
 from .servo_fsm import STATE_TASKS, FsmInputs, FsmParams
@@ -299,8 +299,7 @@ class VisualServo:
         # ṗ_i = −L_v,i R_cᵀ V_i
         v_own = 0.0
         if x.occluder_velocity is not None and occ_in_view:
-            Lv = pixel_interaction(cam, (x.occluder[ho] - x.o_c) @ x.R_c)[:, :, :3]
-            own = -np.einsum("kij,kj->ki", Lv, np.asarray(x.occluder_velocity, float)[ho] @ x.R_c)
+            own = own_image_velocity(cam, x.R_c, x.o_c, x.occluder[ho], np.asarray(x.occluder_velocity, float)[ho])
             v_own = float(np.linalg.norm(own, axis=1).max())
         fin = FsmInputs(e_t=float(np.linalg.norm(e_t)), e_g_com=float(np.linalg.norm(e_g)), a_g=float(a_g),
                         a_o=float(a_o), fov_active=fov_active, occlusion_active=occ_active, path_clear=clear,
