@@ -3,8 +3,8 @@ closed-loop simulated operator over feature-noise seeds: no occluded frame (mj_r
 judge), no FoV violation, the goal reached; without the occlusion rows the same
 operator gets the tool hidden (the rows are doing the work). S_O pushes the occluder to
 the free quadrant on the table's side of the image (``occluder_quadrant = "auto"``):
-A upright (lower left here, the mirror image of the thesis's lower right), B sideways
-(lower right) and C upside down (upper right, faster), as in the thesis."""
+A upright (lower right), B sideways (lower right) and C upside down (upper right,
+faster), as in the thesis."""
 
 from __future__ import annotations
 
@@ -19,10 +19,9 @@ from teleop.summary import vision_summary
 
 SCEN = Path(__file__).resolve().parents[1] / "deploy" / "scenarios"
 CONFIGS = {"A": "sec5_5_config_a.toml", "B": "sec5_5_config_b.toml", "C": "sec5_5_config_c.toml"}
-#: the free quadrant on the table's side (image signs of u − 320, v − 240); the thesis's:
-#: A lower right (its tool in the upper right; here the upright camera sees the tool arm
-#: on the left, the mirror image), B lower right, C upper right
-QUADRANT = {"A": (-1, 1), "B": (1, 1), "C": (1, -1)}
+#: the free quadrant on the table's side (image signs of u − 320, v − 240), the thesis's:
+#: A lower right, B lower right, C upper right
+QUADRANT = {"A": (1, 1), "B": (1, 1), "C": (1, -1)}
 
 
 def _run(path: Path, extra: list[str]) -> tuple[dict, dict]:
