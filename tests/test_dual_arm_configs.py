@@ -38,8 +38,9 @@ def runs():
         path = SCEN / CONFIGS[name]
         on = _run(path, [])
         # without the rows: only as long as it takes the operator to bring the tool behind
+        # (hidden 0.3-0.35 s after the first binding row of the run with them)
         t_first = float(on[1]["t"][np.argmax(on[1]["occlusion_active"])])
-        off = _run(path, ["slave.options.occlusion=false", f"scenario.duration={t_first + 2.5:.2f}"])
+        off = _run(path, ["slave.options.occlusion=false", f"scenario.duration={t_first + 1.0:.2f}"])
         out[name] = (on, off)
     return out
 
