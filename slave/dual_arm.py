@@ -260,6 +260,7 @@ class DualArmSlave(SlaveStation):
         self._gains0 = gains
         #: the quadrant S_O pushes the occluder to, and its reference [px] (_o_ref)
         self._o_quadrant: str | None = None
+        self._o_quadrant_prev: str | None = None
         self._p_o_ref = np.array([w / 2.0, h / 2.0])
         #: the occluder's last measured pose (time, vertices) and its velocity estimate
         self._occ_prev: tuple[float, np.ndarray] | None = None
@@ -309,7 +310,7 @@ class DualArmSlave(SlaveStation):
         if self.fsm.state != "S_O":
             self._o_quadrant = None
         elif self._o_quadrant is None:
-            self._o_quadrant = self._table_quadrant(k)
+            self._o_quadrant = self._o_quadrant_prev = self._table_quadrant(k)
         return corners[self._o_quadrant or self._table_quadrant(k)]
 
     def _free_quadrants(self) -> list[str]:
@@ -333,7 +334,12 @@ class DualArmSlave(SlaveStation):
         as the thesis's camera goes ("one upward", Sec. 5.5). The direction is world down's
         in the image plane (its x_c, y_c components: the camera's tilt, at the principal
         point); under 0.1 (a camera looking within ~6 deg of straight down) neither side is
-        forced and the free quadrant nearer the occluder is taken.
+        forced and the free quadrant nearer the occluder is taken. A later S_O episode keeps
+        the quadrant of the one before unless the other free one is clearly on the table's
+        side (its score (±1, ±1)·down by 0.1 more): zooming in the camera comes to look
+        down, and world down's image shrinks towards the diagonal between the two
+        (measured in the render-mode moving occluder: |down| 0.125 at 5.16 s, scores
+        ±0.012; taking the other quadrant there ended in an infeasible QP from 9.2 s).
         """
         w, h = self.cam.width, self.cam.height
         free = self._free_quadrants()
@@ -341,9 +347,14 @@ class DualArmSlave(SlaveStation):
         p_o = self._last.p_o if self._last is not None else centre
         down = (k["R_c"].T @ np.array([0.0, 0.0, -1.0]))[:2]    # world down, image plane
         sign = {"tl": (-1, -1), "tr": (1, -1), "bl": (-1, 1), "br": (1, 1)}
-        if float(np.linalg.norm(down)) >= 0.1:
-            return max(free, key=lambda q: float(np.dot(sign[q], down)))
-        return min(free, key=lambda q: float(np.linalg.norm(centre + np.array(sign[q]) * centre / 2 - p_o)))
+        score = {q: float(np.dot(sign[q], down)) for q in free}
+        best = max(free, key=lambda q: score[q])
+        prev = self._o_quadrant_prev
+        if prev in free and (float(np.linalg.norm(down)) < 0.1 or score[best] - score[prev] < 0.1):
+            best = prev    # no side told apart (looking down, or world down near the diagonal): as before
+        elif float(np.linalg.norm(down)) < 0.1:
+            best = min(free, key=lambda q: float(np.linalg.norm(centre + np.array(sign[q]) * centre / 2 - p_o)))
+        return best
 
     def _image_operator(self, speed: float, k: Mapping[str, np.ndarray], goal_v: np.ndarray) -> np.ndarray:
         """The tool velocity [m/s, camera frame] a person steering by the image asks for

@@ -119,6 +119,23 @@ def test_table_quadrant_follows_world_down_in_the_image():
     from types import SimpleNamespace
     s._last = SimpleNamespace(p_o=np.array([600.0, 100.0]))
     assert s._table_quadrant({"R_c": down}) == "tr"
+    # a later episode keeps the quadrant of the one before while the sides are not told
+    # apart (world down's image under 0.1, or the two scores within 0.1), else it switches
+    s.p_t_ref, s.p_g_ref = np.array([528.0, 84.0]), np.array([208.0, 324.0])     # free: tl, br
+
+    def cam(dx, dy):
+        """A camera whose world down has the image-plane components (dx, dy): R_cᵀ (0, 0, −1)."""
+        r3 = -np.array([dx, dy, -np.sqrt(1.0 - dx * dx - dy * dy)])
+        r1 = np.cross(r3, [0.0, 1.0, 0.0])
+        r1 /= np.linalg.norm(r1)
+        return {"R_c": np.array([r1, np.cross(r3, r1), r3])}
+
+    s._o_quadrant_prev = "tl"
+    assert s._table_quadrant(cam(0.06, 0.05)) == "tl"      # nearly straight down
+    assert s._table_quadrant(cam(0.30, -0.27)) == "tl"     # scores +-0.03
+    assert s._table_quadrant(cam(0.30, 0.25)) == "br"      # clearly the lower right
+    s._o_quadrant_prev = None
+    assert s._table_quadrant(cam(0.30, -0.27)) == "br"     # first episode: the larger score
 
 
 @pytest.mark.parametrize("seed", [2, 3])
