@@ -70,6 +70,10 @@ from teleop.common.sim.plants.arm import mjcf_from_pinocchio
 from teleop.common.sim.plants.mujoco_plant import MujocoPlant
 from teleop.common.validate import boolean, choice, number
 
+_OBJ_SITE = int(mujoco.mjtObj.mjOBJ_SITE)
+_object_velocity = mujoco.mj_objectVelocity
+_apply_ft = mujoco.mj_applyFT
+
 __all__ = [
     "ARM_FIELDS",
     "ARM_TIMING_FIELDS",
@@ -383,6 +387,7 @@ class ForceAtTcp:
         self.origin = np.asarray(origin, dtype=float).copy()
         self.force = np.zeros(3)
         self._sid: int | None = None
+        self._ids: tuple[int, int] | None = None  # (site, body) ids
         self._v6 = np.zeros(6)
         self._zero = np.zeros(3)
 
@@ -409,15 +414,26 @@ class ForceAtTcp:
         return d.site_xpos[self._sid] - self.origin, self._v6[3:].copy()
 
     def apply(self, plant: MujocoPlant, qfrc: np.ndarray) -> None:
-        """Adds the force's generalised force to ``qfrc`` (MujocoPlant environment hook)."""
-        x, v = self.state(plant)
-        f = np.asarray(self.law(float(plant.data.time), x, v), dtype=float)
+        """Adds the force's generalised force to ``qfrc`` (MujocoPlant environment hook).
+
+        The same as ``F = law(t, *state(plant))`` and ``mj_applyFT`` at the site, with
+        the site's ids looked up once.
+        """
+        ids = self._ids
+        if ids is None:
+            if self._sid is None:
+                self._sid = plant.site_id(SITE)
+            sid = self._sid
+            ids = self._ids = (sid, int(plant.model.site_bodyid[sid]))
+        sid, body = ids
+        m, d = plant.model, plant.data
+        v6 = self._v6
+        _object_velocity(m, d, _OBJ_SITE, sid, v6, 0)
+        p = d.site_xpos[sid]
+        f = np.asarray(self.law(d.time, p - self.origin, v6[3:].copy()), dtype=float)
         self.force = f
         if f[0] != 0.0 or f[1] != 0.0 or f[2] != 0.0:
-            m, d = plant.model, plant.data
-            sid = self._sid
-            assert sid is not None
-            mujoco.mj_applyFT(m, d, f, self._zero, d.site_xpos[sid].copy(), int(m.site_bodyid[sid]), qfrc)
+            _apply_ft(m, d, f, self._zero, p, body, qfrc)
 
 
 def _visual_model(xml: str, wall: tuple[int, float] | None, origin: np.ndarray | None) -> mujoco.MjModel:

@@ -70,6 +70,7 @@ class MessageCodec:
             Field(n, "scalar", "energy") for n in send_extra)
         self._recv_fields = MESSAGE_FIELDS[recv_type] + tuple(
             Field(n, "scalar", "energy") for n in recv_extra)
+        self._send_kinds = tuple((f.name, f.kind == "vector") for f in self._send_fields)
         self._recv_names = frozenset(ENVELOPE) | {f.name for f in self._recv_fields}
         self._limits = {**limits, "energy": math.inf}
         self._packer = msgpack.Packer(use_bin_type=True)
@@ -91,9 +92,14 @@ class MessageCodec:
         """Packs one outgoing message; ``data`` holds exactly the send fields."""
         msg: dict[str, Any] = {"v": SCHEMA_VERSION, "type": self.send_type, "run": self.run_id, "seq": seq,
                                "step": step, "t": t, "wall": wall_ns}
-        for f in self._send_fields:
-            value = data[f.name]
-            msg[f.name] = [float(x) for x in value] if f.kind == "vector" else float(value)
+        for name, vector in self._send_kinds:
+            value = data[name]
+            if not vector:
+                msg[name] = float(value)
+            elif type(value) is np.ndarray and value.dtype == _F64 and value.ndim == 1:
+                msg[name] = value.tolist()  # the same Python floats as float(x) per entry
+            else:
+                msg[name] = [float(x) for x in value]
         return self._packer.pack(msg)
 
     def decode(self, raw: bytes) -> Message:
@@ -152,6 +158,9 @@ class MessageCodec:
                     _bad_value(f, value, limit)
                 data[f.name] = float(value)
         return Message(self.recv_type, seq, step, t, wall, data)
+
+
+_F64 = np.dtype(np.float64)
 
 
 def _bad_value(f: Field, x: float, limit: float) -> None:

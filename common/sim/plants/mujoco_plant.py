@@ -48,7 +48,6 @@ class Environment(Protocol):
 
 
 _WARNINGS = [(int(getattr(mujoco.mjtWarning, n)), n) for n in dir(mujoco.mjtWarning) if n.startswith("mjWARN_")]
-_WARNING_INDEX = np.array([i for i, _ in _WARNINGS], dtype=np.intp)
 
 
 class MujocoPlant:
@@ -95,7 +94,8 @@ class MujocoPlant:
         self.delay_steps = delay_steps
         self._fifo: deque[np.ndarray] = deque()
         self.environments = list(environments)
-        self._qfrc = np.zeros(self.nv)
+        self._qfrc = np.zeros(self.nv)  # the generalised force of a physics step (scratch)
+        self._tau_f = np.zeros(self.nv)  # friction torque of the later physics steps (scratch)
         self.applied_torque = np.zeros(self.nv)  #: actuator torque of the last tick [N m]
         #: the friction torque tau_f(q') of the last tick's first physics step, i.e. at
         #: the tick's start state (None before a step, or without friction) [N m]
@@ -175,36 +175,45 @@ class MujocoPlant:
             tau = self._fifo.popleft()
         self.applied_torque = tau
         d = self.data
-        self._t_start = float(d.time)
+        self._t_start = d.time
         m = self.model
         friction = self.friction
+        envs = self.environments
+        qfrc = self._qfrc
+        tau_f = self._tau_f
+        applied = d.qfrc_applied
+        step1, step2 = mujoco.mj_step1, mujoco.mj_step2
         for i in range(self.substeps):
             # mj_step1 computes the position/velocity stages, so friction and the
             # environments see the current state; mj_step2 then integrates.
-            mujoco.mj_step1(m, d)
-            qfrc = tau.copy()
+            step1(m, d)
             if friction is not None:
-                tau_f = friction.torque(d.qvel)
-                if i == 0:
-                    self.friction_torque_start = tau_f
-                qfrc -= tau_f
-            for env in self.environments:
+                if i == 0:  # kept (and logged): its own array
+                    self.friction_torque_start = tf = friction.torque(d.qvel)
+                else:
+                    tf = friction.torque(d.qvel, out=tau_f)
+                np.subtract(tau, tf, out=qfrc)  # = tau.copy(); qfrc -= tau_f
+            else:
+                qfrc[:] = tau
+            for env in envs:
                 env.apply(self, qfrc)
-            d.qfrc_applied[:] = qfrc
-            mujoco.mj_step2(m, d)
+            applied[:] = qfrc
+            step2(m, d)
         self._check()
 
     def _warning_counts(self) -> np.ndarray:
-        return self.data.warning.number[_WARNING_INDEX]  # fancy indexing: a copy
+        """MuJoCo's warning counters, in ``mjtWarning`` order (a copy)."""
+        return self.data.warning.number.copy()
 
     def _check(self) -> None:
-        counts = self._warning_counts()
+        d = self.data
+        counts = d.warning.number
         if (counts > self._warn0).any():
-            fired = [n for (i, n), c, c0 in zip(_WARNINGS, counts, self._warn0) if c > c0]
+            counts = counts.copy()
+            fired = [n for i, n in _WARNINGS if counts[i] > self._warn0[i]]
             self._warn0 = counts
             # MuJoCo resets the data on a bad qacc: report the time the tick started
-            raise PlantError("MuJoCo warning(s) " + ", ".join(fired), self._t_start, fired)
-        d = self.data
+            raise PlantError("MuJoCo warning(s) " + ", ".join(fired), float(self._t_start), fired)
         if not (math.isfinite(_add_reduce(d.qpos) + _add_reduce(d.qvel))
                 or (np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all())):
             raise PlantError("non-finite state", self.time)
