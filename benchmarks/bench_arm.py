@@ -35,8 +35,15 @@ stations' ``kernel`` option, side by side: the numpy reference path of the MPSMC
 its opt-in compiled closed-form tick (:mod:`teleop.common.control.mpsmc.native`); the
 MPSMC's CPU time on the thread is printed beside its wall time.
 
+``--components`` adds a lockstep pass that times every part of both node steps per tick
+(CPU time on the thread): MPSMC; the plant split into MuJoCo's own ``mj_step1`` +
+``mj_step2`` and the Python around them (friction, the environment force hook,
+``_check``); the station's TCP/sensor reads; the channel's receive and deliver path;
+the recorder's writes (encode + queue); the publish (view, encode, put); and the node
+step against its CPU budget at 1 kHz (p99 <= 400 us: met / NOT met).
+
 Usage: ``.venv/bin/python benchmarks/bench_arm.py [--duration 20] [--ticks 1500] [--rates 250,1000]
-[--skip-realtime] [--rt-priority N] [--pin] [--kernels numpy,native]``
+[--skip-realtime] [--rt-priority N] [--pin] [--kernels numpy,native] [--components]``
 """
 
 from __future__ import annotations
@@ -195,6 +202,150 @@ def bench_inprocess(rate: int, ticks: int, kernel: str = "numpy") -> dict[str, d
     return out
 
 
+class _Acc:
+    """CPU time on the thread (``thread_time_ns``) and calls of one wrapped function."""
+
+    __slots__ = ("calls", "ns")
+
+    def __init__(self) -> None:
+        self.ns = self.calls = 0
+
+
+def _timed(fn, acc: _Acc):
+    tt = time.thread_time_ns
+
+    def wrapper(*a, **kw):
+        c0 = tt()
+        try:
+            return fn(*a, **kw)
+        finally:
+            acc.ns += tt() - c0
+            acc.calls += 1
+    return wrapper
+
+
+#: CPU budget of a whole node step at 1 kHz (issue 15: step p99 <= 400 us)
+NODE_CPU_BUDGET_S = 400e-6
+
+
+def bench_components(rate: int, ticks: int, kernel: str = "numpy") -> dict[str, dict[str, float]]:
+    """CPU time per tick of each part of both station nodes, in lockstep in this process.
+
+    Every part is wrapped in a ``thread_time_ns`` accumulator (about 0.3 us per call
+    of its own, inside the figure), so the parts sum to a little more than the plain
+    node step of :func:`bench_inprocess`; ``mj_step1``/``mj_step2`` are MuJoCo's own C
+    work, everything else in ``plant`` is the Python wrapper around it.
+    """
+    import mujoco
+    import teleop.master  # noqa: F401
+    import teleop.slave  # noqa: F401
+    from teleop.channel.transport import LoopbackPair
+    from teleop.common.runtime.drivers import LockstepInbox
+    from teleop.common.runtime.mcaplog import McapLog
+    from teleop.common.runtime.node import StationNode
+
+    sc = load_scenario(SCENARIO, RATES[rate] + [f"scenario.duration={ticks / rate + 0.2}"] + _kernel_overrides(kernel))
+    pair = LoopbackPair()
+    tmp = Path(tempfile.mkdtemp(prefix="bench_arm_parts_"))
+    logs = {r: McapLog(tmp / f"{r}.mcap", chunk_size=sc.log.chunk_size, flush_interval_s=None, background=True)
+            for r in ("master", "slave")}
+    nodes = {r: StationNode(r, sc, send=getattr(pair, r).send, schedule="stamp", log=logs[r])
+             for r in ("master", "slave")}
+    ep = {"master": pair.master, "slave": pair.slave}
+    inbox = {r: LockstepInbox(n) for r, n in nodes.items()}
+    parts = ("node step", "station step", "MPSMC", "plant", "plant: mj_step1+mj_step2", "plant: friction",
+             "plant: environment hook", "plant: _check", "station: TCP, sensor, reference", "channel: receive",
+             "channel: deliver", "recorder writes", "publish (view, encode, put)")
+    acc = {r: {k: _Acc() for k in parts} for r in nodes}
+    current = {"role": "master"}
+    mj = {name: getattr(mujoco, name) for name in ("mj_step1", "mj_step2")}
+    mj_acc = {r: acc[r]["plant: mj_step1+mj_step2"] for r in nodes}
+
+    def mj_wrap(fn):
+        tt = time.thread_time_ns
+
+        def w(m, d):
+            c0 = tt()
+            fn(m, d)
+            a = mj_acc[current["role"]]
+            a.ns += tt() - c0
+        return w
+
+    for name, fn in mj.items():
+        setattr(mujoco, name, mj_wrap(fn))
+    try:
+        for r, n in nodes.items():
+            a, core = acc[r], n.station.core
+            plant = core.plant
+            core.ctrl.step = _timed(core.ctrl.step, a["MPSMC"])
+            plant.step = _timed(plant.step, a["plant"])
+            object.__setattr__(plant.friction, "torque", _timed(plant.friction.torque, a["plant: friction"]))
+            core.law.apply = _timed(core.law.apply, a["plant: environment hook"])
+            plant._check = _timed(plant._check, a["plant: _check"])
+            n.station.step = _timed(n.station.step, a["station step"])
+            core.tcp = _timed(core.tcp, a["station: TCP, sensor, reference"])
+            core.measure = _timed(core.measure, a["station: TCP, sensor, reference"])
+            n.recorder.write = _timed(n.recorder.write, a["recorder writes"])
+            n.publish = _timed(n.publish, a["publish (view, encode, put)"])
+            n.link.deliver = _timed(n.link.deliver, a["channel: deliver"])
+            inbox[r].feed = _timed(inbox[r].feed, a["channel: receive"])
+            inbox[r].admit_until = _timed(inbox[r].admit_until, a["channel: receive"])
+        for n in nodes.values():
+            n.publish()
+
+        def run(count: int) -> None:
+            tt = time.thread_time_ns
+            for _ in range(count):
+                for role in ("master", "slave"):
+                    current["role"] = role
+                    node = nodes[role]
+                    t_ns = node.k * node.period_ns
+                    c0 = tt()
+                    inbox[role].feed(ep[role].drain(), t_ns)
+                    inbox[role].admit_until(t_ns)
+                    node.step()
+                    a = acc[role]["node step"]
+                    a.ns += tt() - c0
+                    a.calls += 1
+
+        run(20)
+        for r in acc.values():
+            for a in r.values():
+                a.ns = a.calls = 0
+        load0 = os.getloadavg()[0]
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+        try:
+            run(ticks)
+        finally:
+            gc.enable()
+            gc.unfreeze()
+    finally:
+        for name, fn in mj.items():
+            setattr(mujoco, name, fn)
+        for lg in logs.values():
+            lg.close()
+    print(f"\nCPU per tick of each part (thread time, lockstep in process, MPSMC kernel {kernel!r}, {rate} Hz, "
+          f"{ticks} ticks, load average {load0:.2f} before, {os.getloadavg()[0]:.2f} after; each wrapper adds "
+          f"~0.3 us per call):")
+    out: dict[str, dict[str, float]] = {}
+    for role, a in acc.items():
+        per = {k: v.ns / ticks * 1e-3 for k, v in a.items()}
+        plant_py = per["plant"] - per["plant: mj_step1+mj_step2"]
+        node_rest = (per["node step"] - per["station step"] - per["channel: receive"] - per["channel: deliver"]
+                     - per["recorder writes"] - per["publish (view, encode, put)"])
+        station_rest = per["station step"] - per["MPSMC"] - per["plant"] - per["station: TCP, sensor, reference"]
+        print(f"  {role}:")
+        for k in parts:
+            print(f"    {k:34s} {per[k]:7.1f} us")
+        print(f"    {'plant: Python around mj_step':34s} {plant_py:7.1f} us")
+        print(f"    {'station: rest (records, FIR, log3)':34s} {station_rest:7.1f} us")
+        print(f"    {'node: rest (watchdog, scheme, ...)':34s} {node_rest:7.1f} us")
+        out[role] = {**per, "plant python": plant_py, "node rest": node_rest}
+    return out
+
+
 def bench_realtime(rate: int, seconds: float, floors: dict[str, dict[str, np.ndarray]] | None = None,
                    rt_priority: int | None = None, pin: bool = False, kernel: str = "numpy") -> dict[str, dict[str, float]]:
     """Runs both station processes in real time; returns their loop figures."""
@@ -268,6 +419,8 @@ def main() -> None:
                    help="run the station processes with TELEOP_RT_PRIORITY=N (SCHED_FIFO where allowed)")
     p.add_argument("--pin", action="store_true",
                    help="pin the master's loop to CPU 0 and the slave's to CPU 1 (TELEOP_CPUS_MASTER/SLAVE)")
+    p.add_argument("--components", action="store_true",
+                   help="also time each part of the node step (plant wrapper, channel, recorder, ...) per tick")
     p.add_argument("--kernels", default="numpy,native",
                    help="the stations' MPSMC kernel option values to run side by side (default numpy,native)")
     args = p.parse_args()
@@ -276,6 +429,9 @@ def main() -> None:
     print(f"bench_arm: {os.cpu_count()} CPUs, load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}, "
           f"kernels {kernels}")
     inproc = {(rate, kernel): bench_inprocess(rate, args.ticks, kernel) for rate in rates for kernel in kernels}
+    parts = {}
+    if args.components:
+        parts = {(rate, kernel): bench_components(rate, args.ticks, kernel) for rate in rates for kernel in kernels}
     lines = []
     if 1000 in rates:
         for kernel in kernels:
@@ -291,10 +447,19 @@ def main() -> None:
                                  f"{_verdict(p99 <= 150)}")
             for role, r in inproc[1000, kernel].items():
                 st = r["station"]
+                cpu99 = np.percentile(r["cpu"], 99)
                 lines.append(f"arm station step (MPSMC + plant), kernel {kernel!r}, {role:6s}, in process 1 kHz: p50 "
                              f"{np.percentile(st, 50) * 1e6:.0f} / p99 {np.percentile(st, 99) * 1e6:.0f} us; node step "
                              f"CPU p50 {np.percentile(r['cpu'], 50) * 1e6:.0f} / p99 "
-                             f"{np.percentile(r['cpu'], 99) * 1e6:.0f} us")
+                             f"{cpu99 * 1e6:.0f} us vs CPU p99 <= {NODE_CPU_BUDGET_S * 1e6:.0f} us: "
+                             f"{_verdict(cpu99 <= NODE_CPU_BUDGET_S)}")
+    for (rate, kernel), per_role in parts.items():
+        if rate != 1000:
+            continue
+        for role, per in per_role.items():
+            lines.append(f"plant wrapper, kernel {kernel!r}, {role:6s}: {per['plant']:.0f} us CPU per tick, of which "
+                         f"{per['plant python']:.0f} us Python around mj_step1+mj_step2 "
+                         f"({per['plant: mj_step1+mj_step2']:.0f} us) (no target of its own)")
     if not args.skip_realtime:
         for rate in rates:
             for kernel in kernels:
