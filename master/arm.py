@@ -118,11 +118,10 @@ class ArmMaster(MasterStation):
 
     def grip(self, t: float, x: np.ndarray, v: np.ndarray) -> np.ndarray:
         """The operator's force on the arm [N], (3,), at time ``t`` [s] for TCP state x, v."""
-        out = np.empty(3)
         Kh, Dh = self.Kh, self.Dh
-        for k, (xr, vr) in enumerate(self._reference_at(t)):
-            out[k] = Kh * (xr - x[k]) + Dh * (vr - v[k])
-        return out
+        # Python floats: the same IEEE operations as on the array's float64 entries
+        xs, vs = np.asarray(x, dtype=float).tolist(), np.asarray(v, dtype=float).tolist()
+        return np.array([Kh * (xr - xs[k]) + Dh * (vr - vs[k]) for k, (xr, vr) in enumerate(self._reference_at(t))])
 
     def view(self) -> MasterView:
         return MasterView(self.x.copy(), self.v.copy(), self.F_h.copy(), self.F_ed.copy())

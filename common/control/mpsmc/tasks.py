@@ -35,6 +35,9 @@ from teleop.common.control.mpsmc.impedance import Impedance
 from teleop.common.control.robot_model import Kinematics
 from teleop.common.errors import ConfigError
 
+_add_reduce = np.add.reduce
+_F64 = np.dtype(np.float64)
+
 __all__ = ["JointTask", "OrientationTask", "PositionTask", "Task", "TaskTerms"]
 
 #: A pre-planned reference: time [s] -> (position, velocity, acceleration).
@@ -215,6 +218,14 @@ class _VectorReferenceTask(Task):
     ) -> None:
         """Hold x_r [m or rad], ẋ_r, ẍ_r (zero when omitted), each shape (m,)."""
         m = self.dim
+        if (type(x) is np.ndarray and type(xd) is np.ndarray and type(xdd) is np.ndarray
+                and x.dtype == _F64 and xd.dtype == _F64 and xdd.dtype == _F64
+                and x.shape == xd.shape == xdd.shape == (m,)
+                and math.isfinite(_add_reduce(x) + _add_reduce(xd) + _add_reduce(xdd))):
+            # float vectors of the right shape whose sums are finite: every entry is
+            # finite; the same arrays (as views) as the general path below stores
+            self._ref = (x.reshape(-1), xd.reshape(-1), xdd.reshape(-1))
+            return
         vals = []
         for label, a in (("x", x), ("xd", xd), ("xdd", xdd)):
             a = np.zeros(m) if a is None else np.asarray(a, dtype=float).reshape(-1)
