@@ -41,6 +41,11 @@ from teleop.slave.environment import Wall
 __all__ = ["ArmSlave"]
 
 
+def _floats(a) -> list[float]:
+    """A vector's entries as Python floats (float64 values, unchanged)."""
+    return np.asarray(a, dtype=float).tolist()
+
+
 class ArmSlave(SlaveStation):
     """The slave arm: panda + MPSMC enforcing (4.10)-(4.12), in contact with a slab.
 
@@ -102,20 +107,27 @@ class ArmSlave(SlaveStation):
 
     def master_acceleration(self, ref: SlaveReference) -> np.ndarray:
         """Delayed master acceleration rebuilt by (4.12) [m/s^2], (3,)."""
-        return -(self.Dm * np.asarray(ref.v_md, dtype=float) + self.Km * np.asarray(ref.x_md, dtype=float)
-                 - np.asarray(ref.F_hd, dtype=float) + self.kf * np.asarray(ref.F_edd, dtype=float)) / self.Mm
+        return np.array(self._master_acceleration(ref))
+
+    def _master_acceleration(self, ref: SlaveReference) -> list[float]:
+        """(4.12) per axis on Python floats: the same IEEE operations, in the same
+        order, as on float64 arrays (so the same bits), without a dozen array calls."""
+        Dm, Km, kf, Mm = self.Dm, self.Km, self.kf, self.Mm
+        return [-(Dm * v + Km * x - F + kf * Fe) / Mm
+                for v, x, F, Fe in zip(_floats(ref.v_md), _floats(ref.x_md), _floats(ref.F_hd), _floats(ref.F_edd))]
 
     def step(self, t: float, dt: float, ref: SlaveReference, extra_damping: float) -> None:
         kp = self.kp
-        x0 = np.asarray(ref.x_md, dtype=float)
-        v0 = np.asarray(ref.v_md, dtype=float)
-        a0 = self.master_acceleration(ref)
-        self.core.set_reference(kp * x0, kp * v0, kp * a0, t)
+        x0, v0 = _floats(ref.x_md), _floats(ref.v_md)
+        a0 = self._master_acceleration(ref)
+        self.core.set_reference(np.array([kp * x for x in x0]), np.array([kp * v for v in v0]),
+                                np.array([kp * a for a in a0]), t)
         self.core.step(t, -self.F, -extra_damping * self.v)
         self.t = t + dt
         self.x, self.v = self.core.tcp()
         self.F = -self.core.measure(self.force_on_robot(self.t, self.x, self.v))
-        self.x_ref = kp * (x0 + v0 * dt + 0.5 * a0 * dt * dt)
+        # kp (x0 + v0 dt + a0 dt^2 / 2), evaluated as on arrays: ((0.5 a0) dt) dt
+        self.x_ref = np.array([kp * (x + v * dt + 0.5 * a * dt * dt) for x, v, a in zip(x0, v0, a0)])
 
     def record(self) -> dict[str, Any]:
         w = self.wall
