@@ -1,4 +1,4 @@
-"""Build of the optional compiled MPSMC tick (everything else is in pyproject.toml).
+"""Build of the optional compiled MPSMC tick and plant period (everything else is in pyproject.toml).
 
 ``pip install -e .`` (``./dev setup``) compiles ``common/control/mpsmc/_kernel.c`` with the
 system C compiler, the Python headers and numpy's headers (numpy is a build
@@ -19,6 +19,15 @@ setup(
             # a machine without a C compiler still installs; kernel = "native" then
             # fails with a ConfigError that says so (native.py), never a silent numpy run
             optional=True,
-        )
+        ),
+        Extension(
+            # the opt-in compiled plant period (MujocoPlant(kernel="native")); MuJoCo's
+            # functions are taken from the loaded libmujoco at run time: nothing linked
+            "teleop.common.sim.plants._plant",
+            sources=["common/sim/plants/_plant.c"],
+            include_dirs=[numpy.get_include()],
+            extra_compile_args=["-O2", "-std=c99", "-fno-fast-math", "-ffp-contract=off"],
+            optional=True,
+        ),
     ]
 )

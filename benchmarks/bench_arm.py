@@ -43,7 +43,9 @@ the recorder's writes (encode + queue); the publish (view, encode, put); and the
 step against its CPU budget at 1 kHz (p99 <= 400 us: met / NOT met).
 
 Usage: ``.venv/bin/python benchmarks/bench_arm.py [--duration 20] [--ticks 1500] [--rates 250,1000]
-[--skip-realtime] [--rt-priority N] [--pin] [--kernels numpy,native] [--components]``
+[--skip-realtime] [--rt-priority N] [--pin] [--kernels numpy,native] [--components]
+[--plant-kernel numpy|native]`` (``--plant-kernel native``: the stations' opt-in compiled plant
+period, ``options.plant_kernel``).
 """
 
 from __future__ import annotations
@@ -98,8 +100,16 @@ def _ratio(a: np.ndarray, b: np.ndarray) -> str:
             f"x{np.percentile(a, 99) / max(np.percentile(b, 99), 1e-12):5.1f} p99")
 
 
+#: the stations' ``plant_kernel`` option in every run (``--plant-kernel``)
+PLANT_KERNEL = ["numpy"]
+
+
 def _kernel_overrides(kernel: str) -> list[str]:
-    return [f'master.options.kernel="{kernel}"', f'slave.options.kernel="{kernel}"']
+    pk = PLANT_KERNEL[0]
+    ov = [f'master.options.kernel="{kernel}"', f'slave.options.kernel="{kernel}"']
+    if pk != "numpy":  # (only then: a revision without the option runs the default too)
+        ov += [f'master.options.plant_kernel="{pk}"', f'slave.options.plant_kernel="{pk}"']
+    return ov
 
 
 class _CpuTimed:
@@ -419,15 +429,18 @@ def main() -> None:
                    help="run the station processes with TELEOP_RT_PRIORITY=N (SCHED_FIFO where allowed)")
     p.add_argument("--pin", action="store_true",
                    help="pin the master's loop to CPU 0 and the slave's to CPU 1 (TELEOP_CPUS_MASTER/SLAVE)")
+    p.add_argument("--plant-kernel", choices=("numpy", "native"), default="numpy",
+                   help="the stations' plant_kernel option: the plant's period in Python (default) or compiled")
     p.add_argument("--components", action="store_true",
                    help="also time each part of the node step (plant wrapper, channel, recorder, ...) per tick")
     p.add_argument("--kernels", default="numpy,native",
                    help="the stations' MPSMC kernel option values to run side by side (default numpy,native)")
     args = p.parse_args()
+    PLANT_KERNEL[0] = args.plant_kernel
     rates = [int(r) for r in args.rates.split(",")]
     kernels = [k for k in args.kernels.split(",") if k]
     print(f"bench_arm: {os.cpu_count()} CPUs, load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}, "
-          f"kernels {kernels}")
+          f"kernels {kernels}, plant kernel {args.plant_kernel!r}")
     inproc = {(rate, kernel): bench_inprocess(rate, args.ticks, kernel) for rate in rates for kernel in kernels}
     parts = {}
     if args.components:

@@ -35,7 +35,7 @@ Options (``[master.options]`` / ``[slave.options]``, all optional; see
 ``friction_stribeck``, ``friction_smoothing``, ``friction_estimate``,
 ``actuation_delay``, ``torque_fir``, ``predict``, ``force_noise``, ``force_sensor``,
 ``observer_gain``, ``q0``, ``orientation_impedance``, ``joint_damping``,
-``joint_weight``, ``kernel``, ``viewer``, ``render_dir``, ``render_fps``, ``render_size``.
+``joint_weight``, ``kernel``, ``plant_kernel``, ``viewer``, ``render_dir``, ``render_fps``, ``render_size``.
 """
 
 from __future__ import annotations
@@ -67,6 +67,7 @@ from teleop.common.control.robot_model import RobotModel
 from teleop.common.errors import ConfigError
 from teleop.common.scenario.config import Scenario, StationConfig
 from teleop.common.sim.plants.arm import mjcf_from_pinocchio
+from teleop.common.sim.plants.mujoco_plant import KERNELS as PLANT_KERNELS
 from teleop.common.sim.plants.mujoco_plant import MujocoPlant
 from teleop.common.validate import boolean, choice, number
 
@@ -184,6 +185,10 @@ class ArmOptions:
             one compiled call (:mod:`teleop.common.control.mpsmc.native`; equal to the
             numpy path to rounding, not bit for bit; the joint-manifold controllers
             ``mpsmc`` only).
+        plant_kernel: ``"numpy"`` (default) or ``"native"``: the simulated plant's
+            control period (physics steps, friction (3.78), the station's force at the
+            TCP) in one compiled call (``common/sim/plants/_plant.c``; equal to the numpy
+            path to rounding, not bit for bit).
         viewer: open MuJoCo's passive viewer when a display exists.
         render_dir: write PNG frames of the arm there (offscreen; "" for none).
         render_fps: frame rate of ``render_dir`` [1/s].
@@ -212,6 +217,7 @@ class ArmOptions:
     joint_damping: float = 10.0
     joint_weight: float = 0.01
     kernel: str = "numpy"
+    plant_kernel: str = "numpy"
     viewer: bool = False
     render_dir: str = ""
     render_fps: float = 25.0
@@ -246,6 +252,8 @@ class ArmOptions:
             kw["smc_law"] = choice(g("smc_law"), k("smc_law"), ("unit_vector", "elementwise"))
         if "kernel" in table:
             kw["kernel"] = choice(g("kernel"), k("kernel"), KERNELS)
+        if "plant_kernel" in table:
+            kw["plant_kernel"] = choice(g("plant_kernel"), k("plant_kernel"), PLANT_KERNELS)
         if "friction_smoothing" in table:
             kw["friction_smoothing"] = number(g("friction_smoothing"), k("friction_smoothing"), lo=0.0)
         if "friction_estimate" in table:
@@ -412,6 +420,14 @@ class ForceAtTcp:
             mujoco.mj_comVel(m, d)
         mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_SITE, self._sid, self._v6, 0)
         return d.site_xpos[self._sid] - self.origin, self._v6[3:].copy()
+
+    def native_spec(self, plant: MujocoPlant) -> tuple[Callable[[float, np.ndarray, np.ndarray], np.ndarray],
+                                                         np.ndarray, int, int]:
+        """(law, origin, site id, body id): what the compiled plant period (``MujocoPlant(kernel="native")``)
+        needs to evaluate this force at every physics step; it sets :attr:`force` after the period."""
+        if self._sid is None:
+            self._sid = plant.site_id(SITE)
+        return self.law, self.origin, self._sid, int(plant.model.site_bodyid[self._sid])
 
     def apply(self, plant: MujocoPlant, qfrc: np.ndarray) -> None:
         """Adds the force's generalised force to ``qfrc`` (MujocoPlant environment hook).
@@ -608,9 +624,10 @@ class ArmCore:
         mjmodel = _visual_model(xml, wall, self.p0) if visual else mujoco.MjModel.from_xml_string(xml)
         try:
             self.plant = MujocoPlant(mjmodel, dt, friction=self.friction, delay_steps=o.actuation_delay,
-                                     environments=[self.law])
+                                     environments=[self.law], kernel=o.plant_kernel)
         except ConfigError as exc:
-            raise ConfigError(f"{role}.substep", str(exc)) from exc
+            key = f"{role}.options.plant_kernel" if exc.key == "kernel" else f"{role}.substep"
+            raise ConfigError(key, str(exc)[len(exc.key) + 2:] if exc.key == "kernel" else str(exc)) from exc
         self.plant.reset(q0)
         self.fir = TorqueFIR(o.torque_fir, 7)
 

@@ -95,6 +95,7 @@ def arm_plant(
     timestep: float = 0.001,
     delay_steps: int = 0,
     environments: Sequence[Environment] = (),
+    kernel: str = "numpy",
 ) -> MujocoPlant:
     """A :class:`MujocoPlant` of a pinocchio model (the 'true' robot of a test)."""
     return MujocoPlant(
@@ -103,4 +104,5 @@ def arm_plant(
         friction=friction,
         delay_steps=delay_steps,
         environments=environments,
+        kernel=kernel,
     )

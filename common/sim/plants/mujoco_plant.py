@@ -11,6 +11,7 @@ torque commands. MuJoCo warnings (bad qacc, non-finite state, ...) raise
 
 from __future__ import annotations
 
+import ctypes
 import math
 from collections import deque
 from collections.abc import Sequence
@@ -23,7 +24,10 @@ from teleop.common.errors import ConfigError, TeleopError
 
 _add_reduce = np.add.reduce
 
-__all__ = ["Environment", "MujocoPlant", "PlantError"]
+__all__ = ["KERNELS", "Environment", "MujocoPlant", "PlantError"]
+
+#: values of MujocoPlant's ``kernel``
+KERNELS = ("numpy", "native")
 
 
 class PlantError(TeleopError, RuntimeError):
@@ -60,9 +64,16 @@ class MujocoPlant:
         delay_steps: actuation delay d [periods]: the torque given to :meth:`step` at
             tick k acts during tick k+d.
         environments: external force generators, called at every physics step.
+        kernel: ``"numpy"`` (default: the Python physics-step loop below) or
+            ``"native"``: the whole control period in one compiled call
+            (``_plant.c``: friction with libm's tanh/exp, so equal to the numpy path to
+            rounding, not bit for bit); needs at most one environment, one that
+            offers ``native_spec()`` (:class:`~teleop.common.stations.arm.ForceAtTcp`).
 
     Raises:
-        ConfigError: period not a whole multiple of the timestep, bad delay, bad friction size.
+        ConfigError: period not a whole multiple of the timestep, bad delay, bad friction
+            size, an unknown ``kernel`` or one the environments or the build cannot serve
+            (key ``"kernel"``).
     """
 
     def __init__(
@@ -73,6 +84,7 @@ class MujocoPlant:
         friction: StribeckFriction | None = None,
         delay_steps: int = 0,
         environments: Sequence[Environment] = (),
+        kernel: str = "numpy",
     ) -> None:
         self.model = mujoco.MjModel.from_xml_string(model) if isinstance(model, str) else model
         self.data = mujoco.MjData(self.model)
@@ -101,6 +113,10 @@ class MujocoPlant:
         #: the tick's start state (None before a step, or without friction) [N m]
         self.friction_torque_start: np.ndarray | None = None
         self.joint_names = tuple(self.model.joint(i).name for i in range(self.model.njnt))
+        if kernel not in KERNELS:
+            raise ConfigError("kernel", f"must be one of {', '.join(map(repr, KERNELS))}, got {kernel!r}")
+        self.kernel = kernel
+        self._native: _NativePeriod | None = _NativePeriod(self) if kernel == "native" else None
         self._warn0 = self._warning_counts()
         self._t_start = 0.0
 
@@ -176,6 +192,10 @@ class MujocoPlant:
         self.applied_torque = tau
         d = self.data
         self._t_start = d.time
+        if self._native is not None:
+            self._native.step(tau)
+            self._check()
+            return
         m = self.model
         friction = self.friction
         envs = self.environments
@@ -220,6 +240,69 @@ class MujocoPlant:
 
     def __repr__(self) -> str:
         return (
-            f"MujocoPlant(nv={self.nv}, timestep={self.model.opt.timestep}, substeps={self.substeps}, "
+            f"MujocoPlant(kernel={self.kernel!r}, nv={self.nv}, timestep={self.model.opt.timestep}, substeps={self.substeps}, "
             f"delay_steps={self.delay_steps}, friction={self.friction!r}, environments={self.environments!r})"
         )
+
+
+class _NativePeriod:
+    """The arguments of ``_plant.step`` for one plant, packed once (``kernel="native"``)."""
+
+    def __init__(self, plant: MujocoPlant) -> None:
+        try:
+            from teleop.common.sim.plants import _plant
+        except ImportError as exc:
+            raise ConfigError("kernel", "'native' needs the compiled plant period teleop.common.sim.plants._plant, "
+                                        f"which is not built (a C compiler at install time): {exc}") from None
+        envs = plant.environments
+        specs = [getattr(e, "native_spec", None) for e in envs]
+        if len(envs) > 1 or any(s is None for s in specs):
+            raise ConfigError("kernel", f"'native' serves at most one environment offering native_spec() "
+                                        f"(a force law at one site), got {envs!r}")
+        self._step = _plant.step
+        self.plant = plant
+        self.env = envs[0] if envs else None
+        m, d = plant.model, plant.data
+        lib = ctypes.CDLL(_libmujoco())
+        fns = tuple(ctypes.cast(getattr(lib, n), ctypes.c_void_p).value for n in
+                    ("mj_step1", "mj_step2", "mj_objectVelocity", "mj_applyFT"))
+        fr = plant.friction
+        if fr is None:
+            z = np.zeros(plant.nv)
+            friction = (0, z, z, z, z, 0.0)
+        else:
+            friction = (1, np.ascontiguousarray(fr.viscous), np.ascontiguousarray(fr.coulomb),
+                        np.ascontiguousarray(fr._drop), np.ascontiguousarray(fr._neg_alpha), float(fr.smoothing))
+        self._friction = friction
+        # views of the data's own buffers: they stay valid for the data's lifetime
+        self._head = (fns, m._address, d._address, plant.nv, plant.substeps)
+        self._qvel, self._qfrc, self._xpos = d.qvel, d.qfrc_applied, d.site_xpos
+        if self.env is not None:
+            law, origin, sid, body = self.env.native_spec(plant)
+            self._site = (law, np.ascontiguousarray(origin, dtype=float), int(mujoco.mjtObj.mjOBJ_SITE), sid, body)
+        else:
+            self._site = (None, np.zeros(3), 0, 0, 0)
+        self._ts = float(m.opt.timestep)
+
+    def step(self, tau: np.ndarray) -> None:
+        d = self.plant.data
+        fns, maddr, daddr, nv, n = self._head
+        xpos = self._xpos if self._xpos.size else np.zeros(3)
+        tau_f0, force = self._step(fns, maddr, daddr, nv, n, d.time, self._ts, np.ascontiguousarray(tau),
+                                   self._qvel, self._qfrc, xpos, self._friction, self._site)
+        if self.plant.friction is not None:
+            self.plant.friction_torque_start = tau_f0
+        if self.env is not None and force is not None:
+            self.env.force = force
+
+
+def _libmujoco() -> str:
+    """Path of the libmujoco the mujoco package loaded."""
+    import glob
+    import os
+
+    found = sorted(glob.glob(os.path.join(os.path.dirname(mujoco.__file__), "libmujoco.so*"))) or \
+        sorted(glob.glob(os.path.join(os.path.dirname(mujoco.__file__), "libmujoco*.dylib")))
+    if not found:
+        raise ConfigError("kernel", f"'native' found no libmujoco beside {mujoco.__file__}")
+    return found[0]
