@@ -347,9 +347,15 @@ def bench_components(rate: int, ticks: int, kernel: str = "numpy") -> dict[str, 
                      - per["recorder writes"] - per["publish (view, encode, put)"])
         station_rest = per["station step"] - per["MPSMC"] - per["plant"] - per["station: TCP, sensor, reference"]
         print(f"  {role}:")
+        native_plant = PLANT_KERNEL[0] == "native"
         for k in parts:
+            if native_plant and k.startswith("plant: ") and k != "plant: _check":
+                continue  # inside the one compiled call (plant_kernel = "native"): not seen from Python
             print(f"    {k:34s} {per[k]:7.1f} us")
-        print(f"    {'plant: Python around mj_step':34s} {plant_py:7.1f} us")
+        if native_plant:
+            print(f"    {'plant: compiled period + _check':34s} {per['plant']:7.1f} us   (plant_kernel 'native')")
+        else:
+            print(f"    {'plant: Python around mj_step':34s} {plant_py:7.1f} us")
         print(f"    {'station: rest (records, FIR, log3)':34s} {station_rest:7.1f} us")
         print(f"    {'node: rest (watchdog, scheme, ...)':34s} {node_rest:7.1f} us")
         out[role] = {**per, "plant python": plant_py, "node rest": node_rest}
@@ -470,6 +476,10 @@ def main() -> None:
         if rate != 1000:
             continue
         for role, per in per_role.items():
+            if PLANT_KERNEL[0] == "native":
+                lines.append(f"plant (compiled period, plant_kernel 'native'), kernel {kernel!r}, {role:6s}: "
+                             f"{per['plant']:.0f} us CPU per tick (no target of its own)")
+                continue
             lines.append(f"plant wrapper, kernel {kernel!r}, {role:6s}: {per['plant']:.0f} us CPU per tick, of which "
                          f"{per['plant python']:.0f} us Python around mj_step1+mj_step2 "
                          f"({per['plant: mj_step1+mj_step2']:.0f} us) (no target of its own)")
