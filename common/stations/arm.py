@@ -415,6 +415,10 @@ class ForceAtTcp:
             self._sid = plant.site_id(SITE)
         m, d = plant.model, plant.data
         if fresh:
+            done = plant.fresh_site_state  # the compiled period did exactly this at its end
+            if done is not None:
+                plant.fresh_site_state = None
+                return done
             mujoco.mj_kinematics(m, d)
             mujoco.mj_comPos(m, d)
             mujoco.mj_comVel(m, d)

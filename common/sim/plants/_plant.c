@@ -13,6 +13,9 @@
  *   qfrc += J(p)^T F                           mj_applyFT at the site's body
  *   qfrc_applied = qfrc; mj_step2              integration (time += timestep)
  *
+ * and at the period's end the site's position and velocity (mj_kinematics, mj_comPos,
+ * mj_comVel, mj_objectVelocity: what the station reads next, ForceAtTcp.state(fresh=True)).
+ *
  * MuJoCo's functions are called through pointers the caller takes from the loaded
  * libmujoco (ctypes), with the model's and data's addresses (``_address``): nothing is
  * linked and no MuJoCo header is needed (mjModel and mjData stay opaque; the arrays
@@ -44,11 +47,12 @@ static int vec(PyObject *o, npy_intp n, double **out, const char *name) {
 
 /* step(fns, m, d, nv, substeps, t0, ts, tau, qvel, qfrc_applied, site_xpos, friction, law, site) */
 static PyObject *plant_step(PyObject *self, PyObject *args) {
-    unsigned long long f1, f2, fov, fft, maddr, daddr;
+    unsigned long long f1, f2, fov, fft, fkin, fcompos, fcomvel, maddr, daddr;
     int nv, substeps, has_friction, objtype, sid, body;
     double t, ts, eps;
     PyObject *tau_o, *qvel_o, *qfrc_o, *xpos_o, *b_o, *c_o, *drop_o, *na_o, *law, *origin_o;
-    if (!PyArg_ParseTuple(args, "(KKKK)KKiiddOOOO(iOOOOd)(OOiii)", &f1, &f2, &fov, &fft, &maddr, &daddr, &nv,
+    if (!PyArg_ParseTuple(args, "(KKKKKKK)KKiiddOOOO(iOOOOd)(OOiii)", &f1, &f2, &fov, &fft, &fkin, &fcompos, &fcomvel,
+                          &maddr, &daddr, &nv,
                           &substeps, &t, &ts, &tau_o, &qvel_o, &qfrc_o, &xpos_o, &has_friction, &b_o, &c_o, &drop_o,
                           &na_o, &eps, &law, &origin_o, &objtype, &sid, &body))
         return NULL;
@@ -64,6 +68,7 @@ static PyObject *plant_step(PyObject *self, PyObject *args) {
                          vec(na_o, nv, &na, "neg_alpha")))
         return NULL;
     step_t step1 = (step_t)(uintptr_t)f1, step2 = (step_t)(uintptr_t)f2;
+    step_t kin = (step_t)(uintptr_t)fkin, compos = (step_t)(uintptr_t)fcompos, comvel = (step_t)(uintptr_t)fcomvel;
     objvel_t objvel = (objvel_t)(uintptr_t)fov;
     applyft_t applyft = (applyft_t)(uintptr_t)fft;
     const void *m = (const void *)(uintptr_t)maddr;
@@ -134,7 +139,34 @@ static PyObject *plant_step(PyObject *self, PyObject *args) {
         force = Py_None;
         Py_INCREF(force);
     }
-    return Py_BuildValue("(NN)", tf0, force);
+    PyObject *site = Py_None;
+    Py_INCREF(site);
+    if (law != Py_None) {
+        /* the site's state at the period's end, as ForceAtTcp.state(fresh=True) computes it:
+           mj_kinematics, mj_comPos, mj_comVel, mj_objectVelocity */
+        kin(m, d);
+        compos(m, d);
+        comvel(m, d);
+        objvel(m, d, objtype, sid, v6, 0);
+        PyObject *x = PyArray_SimpleNew(1, three, NPY_DOUBLE), *v = PyArray_SimpleNew(1, three, NPY_DOUBLE);
+        if (x == NULL || v == NULL) {
+            Py_XDECREF(x);
+            Py_XDECREF(v);
+            Py_DECREF(site);
+            goto fail;
+        }
+        double *xd = (double *)PyArray_DATA((PyArrayObject *)x), *vd = (double *)PyArray_DATA((PyArrayObject *)v);
+        const double *p = xpos + 3 * sid;
+        for (int k = 0; k < 3; k++) {
+            xd[k] = p[k] - origin[k];
+            vd[k] = v6[3 + k];
+        }
+        Py_DECREF(site);
+        site = Py_BuildValue("(NN)", x, v);
+        if (site == NULL)
+            goto fail;
+    }
+    return Py_BuildValue("(NNN)", tf0, force, site);
 fail:
     Py_DECREF(tf0);
     Py_XDECREF(force);

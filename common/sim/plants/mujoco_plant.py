@@ -116,6 +116,8 @@ class MujocoPlant:
         if kernel not in KERNELS:
             raise ConfigError("kernel", f"must be one of {', '.join(map(repr, KERNELS))}, got {kernel!r}")
         self.kernel = kernel
+        #: kernel "native": the force site's (x, v) computed at the end of the last period
+        self.fresh_site_state: tuple[np.ndarray, np.ndarray] | None = None
         self._native: _NativePeriod | None = _NativePeriod(self) if kernel == "native" else None
         self._warn0 = self._warning_counts()
         self._t_start = 0.0
@@ -165,6 +167,7 @@ class MujocoPlant:
         self.data.qpos[:] = q
         self.data.qvel[:] = 0.0 if v is None else v
         self._fifo.clear()
+        self.fresh_site_state = None
         mujoco.mj_forward(self.model, self.data)
         self._warn0 = self._warning_counts()
 
@@ -265,7 +268,8 @@ class _NativePeriod:
         m, d = plant.model, plant.data
         lib = ctypes.CDLL(_libmujoco())
         fns = tuple(ctypes.cast(getattr(lib, n), ctypes.c_void_p).value for n in
-                    ("mj_step1", "mj_step2", "mj_objectVelocity", "mj_applyFT"))
+                    ("mj_step1", "mj_step2", "mj_objectVelocity", "mj_applyFT", "mj_kinematics", "mj_comPos",
+                     "mj_comVel"))
         fr = plant.friction
         if fr is None:
             z = np.zeros(plant.nv)
@@ -288,12 +292,15 @@ class _NativePeriod:
         d = self.plant.data
         fns, maddr, daddr, nv, n = self._head
         xpos = self._xpos if self._xpos.size else np.zeros(3)
-        tau_f0, force = self._step(fns, maddr, daddr, nv, n, d.time, self._ts, np.ascontiguousarray(tau),
-                                   self._qvel, self._qfrc, xpos, self._friction, self._site)
+        tau_f0, force, site = self._step(fns, maddr, daddr, nv, n, d.time, self._ts, np.ascontiguousarray(tau),
+                                         self._qvel, self._qfrc, xpos, self._friction, self._site)
         if self.plant.friction is not None:
             self.plant.friction_torque_start = tau_f0
         if self.env is not None and force is not None:
             self.env.force = force
+        #: the site's (x, v) at the period's end, kinematics already forwarded (read once by
+        #: ForceAtTcp.state(fresh=True)); None when nothing was computed
+        self.plant.fresh_site_state = site
 
 
 def _libmujoco() -> str:
