@@ -118,3 +118,17 @@ def test_a_force_law_error_propagates():
     p = arm_plant(true.pin_model, 0.002, sites={"ee": "panda_hand_tcp"}, environments=[tcp], kernel="native")
     with pytest.raises(RuntimeError, match="unplugged"):
         p.step(np.zeros(7))
+
+
+def test_mujoco_warnings_and_bad_torques_raise_as_in_python():
+    from teleop.common.sim.plants import PlantError
+
+    true = RobotModel.panda()
+    for kernel in ("numpy", "native"):
+        p = arm_plant(true.pin_model, 0.002, timestep=0.0005, kernel=kernel)
+        p.reset(np.zeros(7))
+        with pytest.raises(PlantError) as exc:
+            p.step(np.full(7, 1e30))
+        assert "mjWARN_BADQACC" in exc.value.warnings, kernel
+        with pytest.raises(PlantError, match="non-finite"):
+            p.step(np.array([np.nan, 0, 0, 0, 0, 0, 0]))

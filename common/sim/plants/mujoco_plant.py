@@ -119,6 +119,8 @@ class MujocoPlant:
         #: kernel "native": the force site's (x, v) computed at the end of the last period
         self.fresh_site_state: tuple[np.ndarray, np.ndarray] | None = None
         self._native: _NativePeriod | None = _NativePeriod(self) if kernel == "native" else None
+        self._wnum = self.data.warning.number  # a live (strided) view of the warning counters
+        self._warn0_bytes = b""
         self._warn0 = self._warning_counts()
         self._t_start = 0.0
 
@@ -226,13 +228,16 @@ class MujocoPlant:
 
     def _warning_counts(self) -> np.ndarray:
         """MuJoCo's warning counters, in ``mjtWarning`` order (a copy)."""
-        return self.data.warning.number.copy()
+        counts = self._wnum.copy()
+        self._warn0_bytes = counts.tobytes()
+        return counts
 
     def _check(self) -> None:
         d = self.data
-        counts = d.warning.number
-        if (counts > self._warn0).any():
-            counts = counts.copy()
+        counts = self._wnum  # a live view of the data's counters
+        # unchanged bytes: no counter rose (the common case, without two numpy calls)
+        if counts.tobytes() != self._warn0_bytes and (counts > self._warn0).any():
+            counts = self._warning_counts()
             fired = [n for i, n in _WARNINGS if counts[i] > self._warn0[i]]
             self._warn0 = counts
             # MuJoCo resets the data on a bad qacc: report the time the tick started
