@@ -84,41 +84,18 @@ class StribeckFriction:
             self.smoothing if smoothing is None else smoothing,
         )
 
-    def torque(self, qdot: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    def torque(self, qdot: np.ndarray) -> np.ndarray:
         """Friction torque opposing the motion, to be *added* to n(q, q̇).
 
         Args:
             qdot: joint velocities, shape (n,) [rad/s].
-            out: where to write tau_f (shape (n,), float, not ``qdot``); None: a new
-                array. The same operations in the same order either way (bit for
-                bit the same values); ``out`` only spares the temporaries.
 
         Returns:
             tau_f, shape (n,) [N m]; the plant applies ``-tau_f``.
         """
         qd = np.asarray(qdot, dtype=float)
-        if out is None:
-            sgn = np.tanh(qd / self.smoothing) if self.smoothing > 0 else np.sign(qd)
-            return self.viscous * qd + (self.coulomb + self._drop * np.exp(self._neg_alpha * np.abs(qd))) * sgn
-        try:
-            sgn, tmp = self._scratch  # type: ignore[attr-defined]
-        except AttributeError:
-            sgn, tmp = np.empty(self.n), np.empty(self.n)
-            object.__setattr__(self, "_scratch", (sgn, tmp))
-        if self.smoothing > 0:
-            np.divide(qd, self.smoothing, out=sgn)
-            np.tanh(sgn, out=sgn)
-        else:
-            np.sign(qd, out=sgn)
-        np.abs(qd, out=tmp)
-        np.multiply(self._neg_alpha, tmp, out=tmp)
-        np.exp(tmp, out=tmp)
-        np.multiply(self._drop, tmp, out=tmp)
-        np.add(self.coulomb, tmp, out=tmp)
-        np.multiply(tmp, sgn, out=tmp)
-        np.multiply(self.viscous, qd, out=out)
-        np.add(out, tmp, out=out)
-        return out
+        sgn = np.tanh(qd / self.smoothing) if self.smoothing > 0 else np.sign(qd)
+        return self.viscous * qd + (self.coulomb + self._drop * np.exp(self._neg_alpha * np.abs(qd))) * sgn
 
     def __repr__(self) -> str:
         f = lambda a: np.array2string(a, precision=3, separator=",")

@@ -107,7 +107,6 @@ class MujocoPlant:
         self._fifo: deque[np.ndarray] = deque()
         self.environments = list(environments)
         self._qfrc = np.zeros(self.nv)  # the generalised force of a physics step (scratch)
-        self._tau_f = np.zeros(self.nv)  # friction torque of the later physics steps (scratch)
         self.applied_torque = np.zeros(self.nv)  #: actuator torque of the last tick [N m]
         #: the friction torque tau_f(q') of the last tick's first physics step, i.e. at
         #: the tick's start state (None before a step, or without friction) [N m]
@@ -205,7 +204,6 @@ class MujocoPlant:
         friction = self.friction
         envs = self.environments
         qfrc = self._qfrc
-        tau_f = self._tau_f
         applied = d.qfrc_applied
         step1, step2 = mujoco.mj_step1, mujoco.mj_step2
         for i in range(self.substeps):
@@ -213,10 +211,9 @@ class MujocoPlant:
             # environments see the current state; mj_step2 then integrates.
             step1(m, d)
             if friction is not None:
-                if i == 0:  # kept (and logged): its own array
-                    self.friction_torque_start = tf = friction.torque(d.qvel)
-                else:
-                    tf = friction.torque(d.qvel, out=tau_f)
+                tf = friction.torque(d.qvel)
+                if i == 0:
+                    self.friction_torque_start = tf
                 np.subtract(tau, tf, out=qfrc)  # = tau.copy(); qfrc -= tau_f
             else:
                 qfrc[:] = tau
