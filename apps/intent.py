@@ -139,6 +139,10 @@ def _eval(args: argparse.Namespace) -> int:
     print("accuracy: " + ", ".join(f"{k} {v:.4f}" for k, v in acc.items()) + "  (thesis Table 6.1: SRN 0.75-0.80, LSTM 0.91-0.92)")
     print("predictor MSE (normalised): " + ", ".join(f"{k} {v:.2e}" for k, v in report["predictor_mse"].items())
           + "  (thesis: 2.9e-6 / 1.2e-5 position only)")
+    if report.get("oracle_accuracy") is not None:
+        print(f"oracle bounds on this set: accuracy <= {report['oracle_accuracy']:.4f} for any classifier; "
+              + ", ".join(f"{k} MSE >= {d['oracle_floor']['per_element']:.2e}"
+                          for k, d in report["predictor_mse_detail"].items() if d.get("oracle_floor")))
     print(f"wrote {args.out}/eval.json and " + ", ".join(p.name for p in plots))
     return 0
 

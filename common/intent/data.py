@@ -188,7 +188,7 @@ def _one(rng: np.random.Generator, spec: DataSpec, change: bool) -> tuple[np.nda
         v = np.where(before[:, None], q1.velocity(t), q2.velocity(t - tc))
         lab = np.where(before, c1, c2)
         info.update(classes=[c1, c2], ends=info["ends"] + [end2.round(6).tolist()], change_time=round(tc, 6),
-                    change_step=int(np.argmax(~before)))
+                    change_step=int(np.argmax(~before)), first_leg_duration=round(T1, 6))
     return p, v, lab, info
 
 

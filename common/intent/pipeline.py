@@ -19,6 +19,7 @@ from .data import IntentData, generate
 from .metrics import classification_report
 from ..errors import ConfigError
 from .models import LoadedModel, load_model, save_model
+from .oracle import oracle_accuracy, oracle_predictor_floor
 from .nets import ClassifierLSTM, ClassifierSRN, PredictorSRN
 from .train import classifier_inputs, fit_normaliser, predictor_io, train_classifier, train_predictor_lm
 
@@ -75,21 +76,45 @@ def predictor_mse_detail(model: LoadedModel, data: IntentData) -> dict:
     per-element figure); ``direct`` / ``with_change``: per element over the reaches without
     and with an on-the-fly goal change; ``after_first_5``: without each trajectory's first
     5 samples (the start, where the duration and so the acceleration are still unknown);
+    ``position`` / ``velocity``: per element over those outputs only; ``by_class``: by the
+    goal class of the predicted sample; ``noisy_targets``: against the measured next sample
+    instead of the noise-free one (the targets are noise-free, "the ideal target
+    prediction" of (6.2)); ``original_units``: the per-element errors in m^2 and m^2/s^2;
     ``noise_floor``: the per-element variance of the measurement noise in these units
-    (what passing the measured state through would cost, with exact dynamics).
+    (what passing the measured state through would cost, with exact dynamics);
+    ``oracle_floor``: :func:`~.oracle.oracle_predictor_floor`, a lower bound for any
+    predictor on this set (None for sets without ``first_leg_duration``).
     """
     e2, m = _predictor_sq_errors(model, data)
     change = np.array([len(i.get("classes", [])) == 2 for i in data.info])
     late = m & (np.arange(m.shape[1])[None, :] >= 5)
     span = (model.normaliser.hi - model.normaliser.lo) / 2.0
     sig = np.concatenate([np.full(3, data.spec.noise_pos), np.full(3, data.spec.noise_vel)])
+    target_cls = np.zeros_like(data.label)
+    target_cls[:, :-1] = data.label[:, 1:]  # the class of the sample being predicted
+    # the same predictions against the measured (noisy) next sample
+    x, _, _ = predictor_io(data, model.normaliser)
+    with torch.no_grad():
+        out = model.net(torch.as_tensor(x, dtype=torch.float64))[0].numpy()
+    noisy = model.normaliser(np.concatenate([data.pos, data.vel], axis=-1))
+    e2n = (out[:, :-1] - noisy[:, 1:]) ** 2
+    e2_units = e2 * span**2
+    floor = oracle_predictor_floor(data, model.normaliser.hi - model.normaliser.lo)
     return {
         "per_element": float(np.mean(e2[m])),
         "per_sample": float(np.mean(e2.sum(-1)[m])),
+        "position": float(np.mean(e2[m][:, :3])),
+        "velocity": float(np.mean(e2[m][:, 3:])),
         "direct": float(np.mean(e2[~change][m[~change]])) if (~change).any() else None,
         "with_change": float(np.mean(e2[change][m[change]])) if change.any() else None,
+        "by_class": {f"G{c}": float(np.mean(e2[m & (target_cls == c)])) for c in range(data.spec.n_classes)
+                     if (m & (target_cls == c)).any()},
         "after_first_5": float(np.mean(e2[late])),
+        "noisy_targets": float(np.mean(e2n[m[:, :-1]])),
+        "original_units": {"position_m2": float(np.mean(e2_units[m][:, :3])),
+                           "velocity_m2_s2": float(np.mean(e2_units[m][:, 3:]))},
         "noise_floor": float(np.mean((sig / span) ** 2)),
+        "oracle_floor": floor,
     }
 
 
@@ -233,6 +258,9 @@ def evaluate(models: dict[str, LoadedModel], data: IntentData, beta: float | Non
         report["bayes"] = {"beta": beta, **classification_report(lp, data.label)}
         accuracy["bayes"] = report["bayes"]["accuracy"]
     report["accuracy"] = accuracy
+    # Upper bound for any classifier of these samples (an oracle told every generation
+    # parameter but the end points, see oracle.py); None for sets from before it.
+    report["oracle_accuracy"] = oracle_accuracy(data)
     report["predictor_mse"] = {n: predictor_mse(models[n], data) for n in ("predictor", "predictor_pos") if n in models}
     report["predictor_mse_detail"] = {n: predictor_mse_detail(models[n], data) for n in ("predictor", "predictor_pos")
                                       if n in models}
