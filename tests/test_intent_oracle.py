@@ -11,7 +11,7 @@ import pytest
 
 from teleop.common.intent.data import DataSpec, IntentData, generate
 from teleop.common.intent.minjerk import min_jerk
-from teleop.common.intent.oracle import oracle_accuracy, oracle_classifier, oracle_predictor_floor
+from teleop.common.intent.oracle import direct_reach_accuracy, oracle_accuracy, oracle_classifier, oracle_predictor_floor
 
 
 def _reaches_to_g1(n: int, seed: int) -> IntentData:
@@ -83,7 +83,13 @@ def test_oracle_bounds_hold_against_the_shipped_networks() -> None:
     ch = [i for i, inf in enumerate(data.info) if len(inf["classes"]) == 2]
     assert all(np.isneginf(lp[i, data.info[i]["change_step"], data.info[i]["classes"][0]]) for i in ch)
     bound = oracle_accuracy(data)
-    assert accuracy(classifier_logp(models, "lstm", data), data.label) <= bound < 1.0
+    lstm = classifier_logp(models, "lstm", data)
+    assert accuracy(lstm, data.label) <= bound < 1.0
+    # direct reaches: the posterior told x0 only (duration summed out) beats the network, and
+    # the oracle that is also told the duration does better still
+    direct = direct_reach_accuracy(data, lstm)
+    assert direct["samples"] == int(data.length[:60].sum())
+    assert direct["network"] <= direct["bayes_x0_known"] <= accuracy(lp[:60], data.label[:60])
     norm = models["predictor"].normaliser
     floor = oracle_predictor_floor(data, norm.hi - norm.lo)
     assert 0 < floor["per_element"] <= predictor_mse(models["predictor"], data)

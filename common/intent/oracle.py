@@ -25,7 +25,11 @@ likelihood of e is Gaussian, N(e_hat, 1/P), with the precision P = sum phi^2 / s
   spread of the new goal's prior. The mean over samples is a lower bound on the
   validation MSE (6.2) of any predictor of the noise-free target from the samples.
 
-Both need ``first_leg_duration`` in the trajectory records (sets written since it was
+- **an achievable reference** (:func:`direct_reach_accuracy`): on the direct reaches,
+  the Bayes posterior told only x0 (which the first sample measures to 1 mm), with the
+  duration summed over its prior: what a classifier of the samples can nearly reach there.
+
+The oracles need ``first_leg_duration`` in the trajectory records (sets written since it was
 added); they return None for older sets.
 """
 
@@ -38,7 +42,7 @@ from scipy.stats import ncx2
 from .data import IntentData
 from .minjerk import min_jerk
 
-__all__ = ["oracle_classifier", "oracle_accuracy", "oracle_predictor_floor"]
+__all__ = ["oracle_classifier", "oracle_accuracy", "oracle_predictor_floor", "direct_reach_posterior", "direct_reach_accuracy"]
 
 
 def _phi(s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -237,3 +241,66 @@ def oracle_predictor_floor(data: IntentData, span: np.ndarray, seed: int = 0, dr
         "velocity": float(e_all[:, 3:].mean()),
         "share_at_change_step": at_change / total if total > 0 else 0.0,
     }
+
+
+def direct_reach_posterior(data: IntentData) -> dict[int, np.ndarray] | None:
+    """Achievable reference for the direct reaches: the Bayes posterior told only the start x0.
+
+    The duration T is unknown and summed over the generator's grid (uniform in
+    ``duration``, on the 5 Hz grid, and at least the time elapsed); the end point is
+    integrated out as in :func:`oracle_classifier`. x0 is the one parameter it is told: the
+    first sample measures it to the position noise, so this is what a classifier of the
+    samples alone can nearly reach on reaches without a change. Returns {trajectory index:
+    log posterior (n, classes)} for the direct reaches.
+    """
+    spec = data.spec
+    sp, sv, sig2, nc = spec.noise_pos, spec.noise_vel, spec.goal_sigma**2, spec.n_classes
+    dt = 1.0 / spec.rate_hz
+    grid = np.arange(max(round(spec.duration[0] / dt), 1), round(spec.duration[1] / dt) + 1) * dt
+    w = np.ones(grid.size)
+    if grid.size > 1:
+        w[0] = w[-1] = 0.5  # the ends of the uniform range round to them half as often
+    out: dict[int, np.ndarray] = {}
+    for i, inf in enumerate(data.info):
+        if len(inf["classes"]) != 1:
+            continue
+        n = int(data.length[i])
+        t = np.arange(n) * dt
+        x0 = np.asarray(inf["start"], dtype=float)
+        a, b = _phi(t[None, :] / grid[:, None])
+        b = b / grid[:, None]
+        rp, rv = data.pos[i, :n] - x0, data.vel[i, :n]  # = (e - x0) a + noise, (e - x0) b + noise
+        P = np.cumsum(a**2 / sp**2 + b**2 / sv**2, axis=1)
+        num = np.cumsum(a[..., None] * rp[None] / sp**2 + b[..., None] * rv[None] / sv**2, axis=1)
+        S = np.cumsum(np.sum(rp**2, axis=1) / sp**2 + np.sum(rv**2, axis=1) / sv**2)
+        Ps = np.where(P > 0, P, 1.0)
+        d_hat = num / Ps[..., None]
+        sse = S[None] - np.sum(num * d_hat, axis=2)
+        e_hat, var = d_hat + x0, 1.0 / Ps
+        lev = np.zeros(P.shape + (nc,))
+        for c in range(1, nc):
+            v = var + sig2
+            lev[..., c] = -0.5 * np.sum((e_hat - data.goals[c - 1]) ** 2, axis=2) / v - 1.5 * np.log(2 * np.pi * v)
+        lev[..., 0] = _g0_log_evidence(data, e_hat.reshape(-1, 3), var.reshape(-1)).reshape(P.shape)
+        lev += (-0.5 * sse + 1.5 * np.log(2 * np.pi * var))[..., None]
+        lev[P <= 0] = 0.0
+        lw = np.where(grid[:, None] >= t[None, :] - 1e-9, np.log(w)[:, None], -np.inf)
+        post = logsumexp(lev + lw[..., None], axis=0)
+        out[i] = post - logsumexp(post, axis=1, keepdims=True)
+    return out
+
+
+def direct_reach_accuracy(data: IntentData, logp: np.ndarray | None = None) -> dict | None:
+    """Accuracy of :func:`direct_reach_posterior` on the direct reaches, and of ``logp``
+    (a network's log probabilities, (N, T, classes)) on the same samples."""
+    post = direct_reach_posterior(data)
+    if not post:
+        return None
+    idx = sorted(post)
+    ok = np.concatenate([np.argmax(post[i], axis=1) == data.label[i, : int(data.length[i])] for i in idx])
+    res = {"bayes_x0_known": float(ok.mean()), "samples": int(ok.size)}
+    if logp is not None:
+        okn = np.concatenate([np.argmax(logp[i, : int(data.length[i])], axis=1) == data.label[i, : int(data.length[i])]
+                              for i in idx])
+        res["network"] = float(okn.mean())
+    return res

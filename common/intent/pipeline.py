@@ -19,7 +19,7 @@ from .data import IntentData, generate
 from .metrics import classification_report
 from ..errors import ConfigError
 from .models import LoadedModel, load_model, save_model
-from .oracle import oracle_accuracy, oracle_predictor_floor
+from .oracle import direct_reach_accuracy, oracle_accuracy, oracle_predictor_floor
 from .nets import ClassifierLSTM, ClassifierSRN, PredictorSRN
 from .train import classifier_inputs, fit_normaliser, predictor_io, train_classifier, train_predictor_lm
 
@@ -261,6 +261,8 @@ def evaluate(models: dict[str, LoadedModel], data: IntentData, beta: float | Non
     # Upper bound for any classifier of these samples (an oracle told every generation
     # parameter but the end points, see oracle.py); None for sets from before it.
     report["oracle_accuracy"] = oracle_accuracy(data)
+    # On the direct reaches: the Bayes posterior told x0 only, beside each network there.
+    report["direct_reaches"] = {n: direct_reach_accuracy(data, arrays[n]) for n in ("srn", "lstm") if n in arrays}
     report["predictor_mse"] = {n: predictor_mse(models[n], data) for n in ("predictor", "predictor_pos") if n in models}
     report["predictor_mse_detail"] = {n: predictor_mse_detail(models[n], data) for n in ("predictor", "predictor_pos")
                                       if n in models}
