@@ -468,13 +468,28 @@ class DualArmSlave(SlaveStation):
             self._robust_bounds(t, k, occ_v)
         out = self.servo.step(self.fsm.state, x)
         self._last = out
-        self.fsm.step(t, out.fsm_inputs)
+        self.fsm.step(t, self._exit_probe(out.fsm_inputs, x))
         c1 = time.perf_counter()
         self.qd = out.qd
         self.scene.step(out.qd)
         self.t = t + dt
         self._measure()
         self._timing = {"t": t, "control": c1 - c0, "plant": time.perf_counter() - c1}
+
+    def _exit_probe(self, fin: Any, x: Any) -> Any:
+        """S_O's exit (5.39) asks that no occlusion constraint be active: in S_O, once the rest of
+        (5.39) holds, the rows are also checked under the controller of the state it would
+        switch to (S_A's (5.33) or S_C's (5.35), the same tick's inputs). S_O's own QP moves the
+        camera so as to push the occluder away, so its rows being slack says nothing of the
+        next state's: leaving while that one's row binds is re-entering S_O at once (render-mode
+        moving occluder: 11 S_O entries, 4 with this check). One extra QP on those ticks only."""
+        from dataclasses import replace
+
+        if self.fsm.state != "S_O" or not self.fsm.exit_ready(fin):
+            return fin
+        if self.servo.step(self.fsm.exit_target(fin), x).occlusion_active:
+            return replace(fin, occlusion_active=True)
+        return fin
 
     def camera_frame(self, t: float) -> tuple[bool, bool]:
         """One image of the ``render`` mode: MuJoCo's offscreen render at the plant's state,

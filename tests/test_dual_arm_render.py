@@ -148,6 +148,7 @@ def test_moving_occluder_in_render_mode_with_the_derived_robust_bounds():
     + detector_error / T, ρ_p = feature_noise + detector_error + rate_noise · age) and it never hides the tool."""
     script = NOMINAL.replace(SCEN, "deploy/scenarios/sec5_5_moving_occluder.toml").replace(
         'print(json.dumps({', 'print(json.dumps({"rate": [float(vis["rate_bound"].min()), float(vis["rate_bound"].max())], '
+        '"so_entries": sum(1 for tr in v["transitions"] if tr[2] == "S_O"), '
         '"noise": [float(vis["noise_bound"].min()), float(vis["noise_bound"].max())], ')
     assert "rate_noise" not in script and "moving_occluder" in script
     r = _run(script)
@@ -157,6 +158,9 @@ def test_moving_occluder_in_render_mode_with_the_derived_robust_bounds():
     assert r["occluded"] == 0 and r["fov"] == 0
     assert r["not_ok"] == 0                    # the clearance rows on, from the estimate
     assert r["states"][:3] == ["S_S", "S_A", "S_O"] and r["states"][-1] == "S_C" and r["reached"]
+    # S_O is left only when the next state's own rows would not bind (DualArmSlave._exit_probe):
+    # 4 S_O entries (11 without that check; the thesis shows one)
+    assert 1 <= r["so_entries"] <= 4, r["so_entries"]
 
 
 def test_detector_error_is_validated():

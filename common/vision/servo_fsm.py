@@ -8,7 +8,9 @@ States: ``S_S`` setup (5.31), ``S_A`` approach (5.33), ``S_C`` conclusion (5.35)
 * S_C → S_S (5.36): a FoV constraint is active;
 * S_A → S_O, S_C → S_O (5.37): an occlusion constraint is active;
 * S_O → S_A / S_C (5.39): a straight image path from p_t to p_g exists, a_o < a_o,thr,
-  no occlusion constraint is active, and none would bind again at once (the tool point
+  no occlusion constraint is active (S_O's, and the dual-arm station also solves the next
+  state's QP on those ticks: none of its rows may bind, ``DualArmSlave._exit_probe``),
+  and none would bind again at once (the tool point
   and the goal centroid beyond the band ``exit_distance`` of :class:`FsmInputs` around
   the occluder's silhouette); all for ``exit_dwell`` s, see :class:`FsmParams`,
   and a_g < a_g,thr (→ S_A) or >= (→ S_C) (the
