@@ -82,6 +82,11 @@ def _pin_piqp() -> None:
     ``__init__`` picks the AVX-512 build where the CPU has it): the instruction-set probe
     it consults is answered before piqp is imported. Call before anything imports piqp."""
     assert "piqp" not in sys.modules, "piqp was imported before the pin"
+    from numpy._core._multiarray_umath import __cpu_features__
+
+    if not __cpu_features__.get("X86_V3"):
+        raise SystemExit("the golden digests were recorded on the x86-64-v3 (AVX2 + FMA) kernels, "
+                         "which this CPU cannot run: they cannot be checked here")
     sys.modules["piqp.instruction_set"] = types.SimpleNamespace(avx512f=False, avx2=True)
 
 
