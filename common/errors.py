@@ -16,10 +16,12 @@ class ConfigError(TeleopError, ValueError):
 
     Attributes:
         key: dotted path of the offending key (``"channel.delay.d_max"``).
+        message: what is wrong with it (the text after ``key: ``).
     """
 
     def __init__(self, key: str, message: str) -> None:
         self.key = key
+        self.message = message
         super().__init__(f"{key}: {message}" if key else message)
 
 

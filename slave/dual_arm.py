@@ -59,6 +59,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Mapping
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -483,8 +484,6 @@ class DualArmSlave(SlaveStation):
         camera so as to push the occluder away, so its rows being slack says nothing of the
         next state's: leaving while that one's row binds is re-entering S_O at once (render-mode
         moving occluder: 11 S_O entries, 4 with this check). One extra QP on those ticks only."""
-        from dataclasses import replace
-
         if self.fsm.state != "S_O" or not self.fsm.exit_ready(fin):
             return fin
         if self.servo.step(self.fsm.exit_target(fin), x).occlusion_active:
@@ -577,8 +576,6 @@ class DualArmSlave(SlaveStation):
         estimated corner's depth, f the focal length): 1.6-4 mm at 0.2-0.5 m.
         The QP is otherwise unchanged; ``_new_measurement`` only takes the frame.
         """
-        from dataclasses import replace
-
         g0 = self._gains0
         age = max(0.0, t - self.frame_t)
         z_max = float(np.max((occ_v - k["o_c"]) @ k["R_c"][:, 2]))

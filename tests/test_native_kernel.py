@@ -98,6 +98,9 @@ def _run_pair(ctrls, plant, push, ticks: int) -> tuple[int, int]:
         plant.step(oa.tau)
     assert a.status_counts == b.status_counts
     assert worst < 1e-9
+    # the native controller really ran its kernel on every closed-form tick (a kernel
+    # that always handed back to numpy would pass the comparisons above trivially)
+    assert b._native is not None and b._native.ticks == ticks - qp_ticks, (b._native.ticks, ticks, qp_ticks)
     return qp_ticks, ticks
 
 

@@ -630,8 +630,9 @@ class ArmCore:
             self.plant = MujocoPlant(mjmodel, dt, friction=self.friction, delay_steps=o.actuation_delay,
                                      environments=[self.law], kernel=o.plant_kernel)
         except ConfigError as exc:
-            key = f"{role}.options.plant_kernel" if exc.key == "kernel" else f"{role}.substep"
-            raise ConfigError(key, str(exc)[len(exc.key) + 2:] if exc.key == "kernel" else str(exc)) from exc
+            if exc.key == "kernel":
+                raise ConfigError(f"{role}.options.plant_kernel", exc.message) from exc
+            raise ConfigError(f"{role}.substep", str(exc)) from exc
         self.plant.reset(q0)
         self.fir = TorqueFIR(o.torque_fir, 7)
 
@@ -657,7 +658,7 @@ class ArmCore:
         except ConfigError as exc:
             if exc.key != "kernel":
                 raise
-            raise ConfigError(f"{role}.options.kernel", str(exc)[len(exc.key) + 2:]) from exc
+            raise ConfigError(f"{role}.options.kernel", exc.message) from exc
         self.task.set_reference(self.p0)
         self._ref = (np.zeros(3), np.zeros(3), np.zeros(3))
         self.rng = np.random.default_rng(seed + 8)

@@ -22,6 +22,8 @@ import numpy as np
 from teleop.common.errors import MessageError
 from teleop.common.wire.ports import ENVELOPE, MESSAGE_FIELDS, SCHEMA_VERSION, Field
 
+_F64 = np.dtype(np.float64)
+
 __all__ = ["Message", "MessageCodec"]
 
 
@@ -159,8 +161,6 @@ class MessageCodec:
                 data[f.name] = float(value)
         return Message(self.recv_type, seq, step, t, wall, data)
 
-
-_F64 = np.dtype(np.float64)
 
 
 def _bad_value(f: Field, x: float, limit: float) -> None:

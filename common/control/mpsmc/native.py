@@ -150,6 +150,8 @@ class NativeKernel:
         self.limits = ctrl.limits
         self._tasks = tuple((t, _KINDS[type(t)]) for t in ctrl.tasks)
         self._dims = tuple(t.dim for t in ctrl.tasks)
+        #: ticks this kernel computed (the others ran the numpy tick)
+        self.ticks = 0
 
     def tick(self, ctrl, q, v, ve, v_sigma, t_eval, kin, f_meas, t_start):
         """One closed-form tick; the ControlOutput, or None to run the numpy tick.
@@ -184,6 +186,7 @@ class NativeKernel:
             ctrl._predictor.push(v0, v0 + v_smc)
         ctrl._t += cfg.dt
         ctrl.status_counts["ok"] += 1
+        self.ticks += 1
         if ctrl._last_status != "ok":
             _log.info("MPSMC status %s -> %s at t=%.3f s%s", ctrl._last_status, "ok", ctrl._t - cfg.dt, "")
             ctrl._last_status = "ok"
