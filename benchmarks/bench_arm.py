@@ -363,10 +363,12 @@ def bench_components(rate: int, ticks: int, kernel: str = "numpy") -> dict[str, 
 
 
 def bench_realtime(rate: int, seconds: float, floors: dict[str, dict[str, np.ndarray]] | None = None,
-                   rt_priority: int | None = None, pin: bool = False, kernel: str = "numpy") -> dict[str, dict[str, float]]:
-    """Runs both station processes in real time; returns their loop figures."""
-    out_dir = Path(tempfile.mkdtemp(prefix=f"bench_arm_{rate}_{kernel}_"))
+                   rt_priority: int | None = None, pin: bool = False, kernel: str = "numpy",
+                   writer: str = "auto") -> dict[str, dict[str, float]]:
+    """Runs both station processes in real time (``log.writer`` = ``writer``); returns their loop figures."""
+    out_dir = Path(tempfile.mkdtemp(prefix=f"bench_arm_{rate}_{kernel}_{writer}_"))
     ov = RATES[rate] + _kernel_overrides(kernel) + [f"scenario.duration={seconds}", 'scenario.clock="realtime"',
+                        f'log.writer="{writer}"',
                         # a long hold: the press lasts the whole run
                         f"master.operator.hold_time={max(1.0, seconds - 6.0)}"]
     ov += loopback_overrides(free_port(), f"teleop/bench-arm-{uuid.uuid4().hex[:8]}")
@@ -387,7 +389,7 @@ def bench_realtime(rate: int, seconds: float, floors: dict[str, dict[str, np.nda
             else:
                 os.environ[k] = v
     load1 = os.getloadavg()[0]
-    print(f"\nreal time, MPSMC kernel {kernel!r}, two processes over Zenoh, {rate} Hz, {seconds:g} s "
+    print(f"\nreal time, MPSMC kernel {kernel!r}, log writer {writer!r}, two processes over Zenoh, {rate} Hz, {seconds:g} s "
           f"(load average {load0:.2f} before, {load1:.2f} after; logs in {out_dir}"
           f"{'; SCHED_FIFO %d' % rt_priority if rt_priority is not None else ''}"
           f"{'; master loop on CPU 0, slave loop on CPU 1' if pin else ''}):")
@@ -441,10 +443,14 @@ def main() -> None:
                    help="also time each part of the node step (plant wrapper, channel, recorder, ...) per tick")
     p.add_argument("--kernels", default="numpy,native",
                    help="the stations' MPSMC kernel option values to run side by side (default numpy,native)")
+    p.add_argument("--log-writers", default="auto",
+                   help="the stations' log.writer values to run side by side in real time, comma-separated "
+                        "(auto = a writer process; e.g. process,thread)")
     args = p.parse_args()
     PLANT_KERNEL[0] = args.plant_kernel
     rates = [int(r) for r in args.rates.split(",")]
     kernels = [k for k in args.kernels.split(",") if k]
+    writers = [w for w in args.log_writers.split(",") if w]
     print(f"bench_arm: {os.cpu_count()} CPUs, load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}, "
           f"kernels {kernels}, plant kernel {args.plant_kernel!r}")
     inproc = {(rate, kernel): bench_inprocess(rate, args.ticks, kernel) for rate in rates for kernel in kernels}
@@ -485,14 +491,16 @@ def main() -> None:
                          f"({per['plant: mj_step1+mj_step2']:.0f} us) (no target of its own)")
     if not args.skip_realtime:
         for rate in rates:
-            for kernel in kernels:
-                r = bench_realtime(rate, args.duration, inproc.get((rate, kernel)), args.rt_priority, args.pin, kernel)
+            for kernel, writer in ((k, w) for k in kernels for w in writers):
+                r = bench_realtime(rate, args.duration, inproc.get((rate, kernel)), args.rt_priority, args.pin, kernel,
+                                   writer)
                 if rate != 1000:
                     continue
                 if not r:
-                    lines.append(f"arm stations at 1 kHz real time, kernel {kernel!r}: the run failed: NOT met")
+                    lines.append(f"arm stations at 1 kHz real time, kernel {kernel!r}, log writer {writer!r}: "
+                                 "the run failed: NOT met")
                 for role, v in r.items():
-                    lines.append(f"arm {role:6s} 1 kHz real time, kernel {kernel!r}: deadline misses "
+                    lines.append(f"arm {role:6s} 1 kHz real time, kernel {kernel!r}, log writer {writer!r}: deadline misses "
                                  f"{v['miss_ratio']:.3%} vs <= 0.1 %: {_verdict(v['miss_ratio'] <= 1e-3)}; step p50 "
                                  f"{v['p50'] * 1e6:.0f} / p99 {v['p99'] * 1e6:.0f} us vs p99 <= 400 us: "
                                  f"{_verdict(v['p99'] <= 400e-6)} (CPU p50 {v['cpu_p50'] * 1e6:.0f} / p99 "

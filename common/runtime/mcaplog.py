@@ -37,6 +37,16 @@ Background writing (``background=True``, the station processes in real time):
     Every other call (topics, metadata, flush, close) first waits for the queue to
     drain. An error of the writer thread (e.g. a full disk) is raised by the next call.
 
+Writer process (``background="process"``, the station processes in real time):
+    as above, but the writer thread only hands the queued bytes in batches through a
+    pipe to a child process, which makes the same calls on an in-line log (the same
+    file, byte for byte) and so finishes, compresses and writes the chunks outside this
+    process and its GIL. Measured (``benchmarks/bench_arm.py``): with the chunk work in
+    the process, a 1 kHz arm station missed a deadline at most chunk finishes (the
+    writer thread holds the GIL for a few hundred microseconds of each); see
+    :mod:`teleop.common.runtime.mcapsink` for the protocol and what a killed station
+    leaves (the file up to the last message handed over, not closed in order).
+
 Non-finite floats:
     JSON has no NaN or infinity; such values are written as ``null`` (a strict JSON
     parser, as Foxglove's, then still reads the message). :func:`read_messages`
@@ -65,7 +75,7 @@ from collections import deque
 from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
 from types import TracebackType
-from typing import IO, Any, Literal, NamedTuple
+from typing import IO, TYPE_CHECKING, Any, Literal, NamedTuple
 
 import numpy as np
 from mcap.exceptions import InvalidMagic, McapError
@@ -74,6 +84,9 @@ from mcap.records import Channel, Message, MessageIndex, Metadata, Schema
 from mcap.stream_reader import CRCValidationError, StreamReader
 from mcap.writer import CompressionType, Writer
 from teleop.common.errors import TeleopError
+
+if TYPE_CHECKING:
+    from teleop.common.runtime.mcapsink import WriterProcess
 
 __all__ = [
     "FIELD_TYPES",
@@ -279,6 +292,13 @@ class _MessageAppender:
 WRITER_POLL_S = 0.002
 #: messages the background writer adds before it yields the GIL to the control loop
 _WRITER_BATCH = 16
+#: most messages the sender hands to the writer process in one batch (one msgpack call
+#: holds the GIL: about 0.3 us a message)
+_SENDER_BATCH = 128
+
+
+class _WriterProcessFailed(Exception):
+    """The writer process stopped (its own error, or it died)."""
 
 
 class _Topic:
@@ -308,7 +328,9 @@ class McapLog:
             chunking, required for byte-identical lockstep logs).
         profile: MCAP header profile.
         compression: chunk compression, ``"zstd"``, ``"lz4"`` or ``"none"``.
-        background: finish and write chunks on a writer thread (module docstring).
+        background: ``True`` or ``"thread"``: finish and write chunks on a writer thread;
+            ``"process"``: in a writer process (:mod:`teleop.common.runtime.mcapsink`);
+            ``False``: in line (module docstring).
         queue_limit: with ``background``: most messages queued before :meth:`write`
             waits for the writer.
 
@@ -331,10 +353,13 @@ class McapLog:
         flush_interval_s: float | None = 0.5,
         profile: str = "teleop",
         compression: Literal["zstd", "lz4", "none"] = "zstd",
-        background: bool = False,
+        background: bool | Literal["thread", "process"] = False,
         queue_limit: int = 50_000,
     ) -> None:
         self._path = Path(path)
+        mode = ("thread" if background else "inline") if isinstance(background, bool) else background
+        if mode not in ("inline", "thread", "process"):
+            raise McapLogError(path, f"background must be False, True, 'thread' or 'process', got {background!r}")
         if not isinstance(chunk_size, int) or chunk_size <= 0:
             raise McapLogError(path, f"chunk_size must be a positive int [bytes], got {chunk_size!r}")
         if flush_interval_s is not None and not (
@@ -355,20 +380,13 @@ class McapLog:
         self._profile = profile
         self._topics: dict[str, _Topic] = {}
         self._pending = 0  # uncompressed bytes in the open chunk (our own count)
-        self._file: IO[bytes] = open(self._path, "wb")  # noqa: SIM115 - closed in close()
-        self._writer: Writer | None = None
-        try:
-            # The Writer never finishes a chunk on its own (its chunk_size is out of
-            # reach): we do it through the public Writer.flush(), which finishes the open
-            # chunk and flushes the stream, so every chunk boundary also reaches the OS.
-            writer = Writer(self._file, chunk_size=1 << 62, compression=_COMPRESSION[compression])
-            writer.start(profile=profile)
-        except BaseException:
-            self._file.close()
-            raise
-        self._writer = writer
-        #: the fast path of :meth:`write` (None: the writer's own ``add_message``)
-        self._append = None if os.environ.get("TELEOP_MCAP_SLOW") else _MessageAppender.for_writer(writer)
+        self._closed = False
+        #: background="process": the writer process that owns the file (module mcapsink)
+        self._proc: WriterProcess | None = None
+        if mode == "process":
+            self._start_writer_process(chunk_size, flush_interval_s, profile, compression)
+        else:
+            self._open_file(compression, profile)
         self._last_chunk = time.monotonic()
         self._queue: deque[tuple[int, int, bytes, int, int]] | None = None
         self._queue_limit = max(1, int(queue_limit))
@@ -387,11 +405,40 @@ class McapLog:
         except BaseException:
             self.close()
             raise
-        if background:
+        if mode != "inline":
             self._queue = deque()
-            self._thread = threading.Thread(target=self._writer_loop, name=f"mcap-writer {self._path.name}",
-                                            daemon=True)
+            loop = self._sender_loop if mode == "process" else self._writer_loop
+            self._thread = threading.Thread(target=loop, name=f"mcap-writer {self._path.name}", daemon=True)
             self._thread.start()
+
+    def _open_file(self, compression: str, profile: str) -> None:
+        self._file: IO[bytes] | None = open(self._path, "wb")  # noqa: SIM115 - closed in close()
+        self._writer: Writer | None = None
+        try:
+            # The Writer never finishes a chunk on its own (its chunk_size is out of
+            # reach): we do it through the public Writer.flush(), which finishes the open
+            # chunk and flushes the stream, so every chunk boundary also reaches the OS.
+            writer = Writer(self._file, chunk_size=1 << 62, compression=_COMPRESSION[compression])
+            writer.start(profile=profile)
+        except BaseException:
+            self._file.close()
+            raise
+        self._writer = writer
+        #: the fast path of :meth:`write` (None: the writer's own ``add_message``)
+        self._append = None if os.environ.get("TELEOP_MCAP_SLOW") else _MessageAppender.for_writer(writer)
+
+    def _start_writer_process(self, chunk_size: int, flush_interval_s: float | None, profile: str,
+                              compression: str) -> None:
+        from teleop.common.runtime.mcapsink import WriterProcess
+
+        self._file = None
+        self._writer = None
+        self._append = None
+        try:
+            self._proc = WriterProcess(self._path, {"chunk_size": chunk_size, "flush_interval_s": flush_interval_s,
+                                                    "profile": profile, "compression": compression})
+        except (OSError, RuntimeError) as exc:
+            raise McapLogError(self._path, f"the writer process did not start: {exc}") from None
 
     @property
     def writer_thread_id(self) -> int | None:
@@ -424,10 +471,36 @@ class McapLog:
                 return
             time.sleep(0)  # let the control loop have the GIL between batches
 
+    def _sender_loop(self) -> None:
+        """``background="process"``: hands the queue to the writer process in batches
+        (one msgpack call and one ``write(2)``, outside the GIL, per batch)."""
+        q = self._queue
+        proc = self._proc
+        assert q is not None and proc is not None
+        pop = q.popleft
+        send = proc.send_messages
+        lock = self._lock
+        while True:
+            if not q:
+                if self._stop:
+                    return
+                time.sleep(WRITER_POLL_S)
+                continue
+            try:
+                with lock:
+                    send([pop() for _ in range(min(len(q), _SENDER_BATCH))])
+            except BaseException as exc:  # noqa: BLE001 - handed to the caller's thread
+                why = proc.failure() if isinstance(exc, OSError) else f"{type(exc).__name__}: {exc}"
+                self._error = self._failed = _WriterProcessFailed(why)
+                q.clear()
+                return
+
     def _raise_writer_error(self) -> None:
         err = self._error
         if err is not None:
             self._error = None
+            if isinstance(err, _WriterProcessFailed):
+                raise McapLogError(self._path, f"the writer process failed: {err}") from None
             raise McapLogError(self._path, f"background writer failed: {type(err).__name__}: {err}") from err
 
     def _sync(self) -> None:
@@ -442,7 +515,7 @@ class McapLog:
         self._raise_writer_error()
 
     def __repr__(self) -> str:
-        state = "closed" if self._writer is None else "open"
+        state = "closed" if self._closed else "open"
         return (
             f"McapLog({str(self._path)!r}, chunk_size={self._chunk_size}, "
             f"flush_interval_s={self._flush_interval_s}, compression={self._compression!r}, "
@@ -464,6 +537,17 @@ class McapLog:
             raise McapLogError(self._path, "log is closed")
         return self._writer
 
+    def _check_open(self) -> None:
+        if self._closed:
+            raise McapLogError(self._path, "log is closed")
+
+    def _ask_writer_process(self, method: Any, *args: Any) -> Any:
+        try:
+            return method(*args)
+        except RuntimeError as exc:
+            self._failed = exc
+            raise McapLogError(self._path, f"the writer process failed: {exc}") from None
+
     def add_topic(self, topic: str, properties: Mapping[str, str]) -> None:
         """Declares a topic (a channel with its JSON schema).
 
@@ -479,7 +563,7 @@ class McapLog:
             McapLogError: an unknown field type, a reserved field name, a topic
                 redefined with other properties, or a closed log.
         """
-        writer = self._open_writer()
+        self._check_open()
         props = dict(properties)
         for name, kind in props.items():
             if kind not in FIELD_TYPES:
@@ -499,6 +583,10 @@ class McapLog:
                     f"not {props}",
                 )
             return
+        if self._proc is not None:
+            self._topics[topic] = _Topic(self._ask_writer_process(self._proc.add_topic, topic, props), props)
+            return
+        writer = self._open_writer()
         schema = {
             "type": "object",
             "properties": {name: FIELD_TYPES[kind] for name, kind in props.items()},
@@ -539,8 +627,7 @@ class McapLog:
             entry = self._topics[topic]
         except KeyError:
             raise UnknownTopicError(self._path, topic, self._topics) from None
-        writer = self._writer
-        if writer is None:
+        if self._closed:
             raise McapLogError(self._path, "log is closed")
         if payload.keys() != entry.fields:
             raise self._fields_error(topic, entry, payload)
@@ -632,7 +719,7 @@ class McapLog:
         Raises:
             McapLogError: a non-string key or value, or a closed log.
         """
-        writer = self._open_writer()
+        self._check_open()
         self._sync()
         for key, value in data.items():
             if not isinstance(key, str) or not isinstance(value, str):
@@ -641,7 +728,11 @@ class McapLog:
                     f"metadata {name!r} key {key!r}: keys and values must be str, "
                     f"got {type(key).__name__} -> {type(value).__name__}",
                 )
-        writer.add_metadata(name, dict(data))
+        if self._proc is not None:
+            self._ask_writer_process(self._proc.add_metadata, name, dict(data))
+            return
+        self._open_writer().add_metadata(name, dict(data))
+        assert self._file is not None
         self._file.flush()  # the record is outside any chunk: push it out now
 
     def flush(self) -> None:
@@ -651,8 +742,11 @@ class McapLog:
         Raises:
             McapLogError: the log is closed.
         """
-        self._open_writer()
+        self._check_open()
         self._sync()
+        if self._proc is not None:
+            self._ask_writer_process(self._proc.flush)
+            return
         self._flush()
 
     def _flush(self) -> None:
@@ -669,16 +763,40 @@ class McapLog:
         Raises:
             McapLogError: the background writer had failed (the file is closed all the same).
         """
+        self._end(complete=True)
+
+    def close_incomplete(self) -> None:
+        """Writes what is queued and finishes the open chunk, then closes the file without
+        its summary and footer: the file reads as a log that did not end in order
+        (:func:`is_complete` is False; what the writer process does when its station
+        died). Idempotent."""
+        self._end(complete=False)
+
+    def _end(self, *, complete: bool) -> None:
         thread, self._thread = self._thread, None
         if thread is not None:
             self._stop = True
             thread.join()
-        writer, self._writer = self._writer, None
-        if writer is None:
+        if self._closed:
             return
+        self._closed = True
+        proc = self._proc
+        if proc is not None:
+            try:
+                if self._failed is None and complete:
+                    self._ask_writer_process(proc.close)
+            finally:
+                proc.abandon()
+            self._raise_writer_error()
+            return
+        writer, self._writer = self._writer, None
+        assert writer is not None and self._file is not None
         try:
             if self._failed is None:
-                writer.finish()
+                if complete:
+                    writer.finish()
+                elif self._pending:
+                    writer.flush()
         finally:
             self._file.close()
         self._raise_writer_error()

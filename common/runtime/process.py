@@ -68,6 +68,22 @@ def _on_sigterm(signum: int, frame: Any) -> None:
     raise _Terminated(128 + signum)
 
 
+def log_writer(scenario: Scenario) -> bool | str:
+    """The ``background`` of the station's :class:`McapLog` from ``log.writer``.
+
+    ``"auto"``: real time hands the chunks to a writer process (the chunk work held the
+    GIL inside 1 kHz control steps: ``benchmarks/bench_arm.py``); lockstep steps back to
+    back, where a writer thread only contends for the GIL (measured: +10-30 % CPU per
+    step), so it writes in line. ``TELEOP_LOG_INLINE=1`` writes in line always.
+    """
+    writer = scenario.log.writer
+    if os.environ.get("TELEOP_LOG_INLINE"):
+        writer = "inline"
+    elif writer == "auto":
+        writer = "inline" if scenario.scenario.clock == "lockstep" else "process"
+    return {"inline": False, "thread": "thread", "process": "process"}[writer]
+
+
 def run_station(role: str, scenario: Scenario, out_dir: str | Path,
                 live: tuple[str, int] | None = None) -> dict[str, Any]:
     """Runs one station process to the end of the scenario.
@@ -89,11 +105,7 @@ def run_station(role: str, scenario: Scenario, out_dir: str | Path,
     old = signal.signal(signal.SIGTERM, _on_sigterm)
     mlog = McapLog(out / f"{role}.mcap", chunk_size=scenario.log.chunk_size,
                    flush_interval_s=None if lockstep else scenario.log.flush_interval,
-                   metadata=log_metadata(scenario),
-                   # real time: chunks off the control thread; lockstep steps back to back,
-                   # where a second thread only contends for the GIL (measured: +10-30 %
-                   # CPU per step), so it writes in line; TELEOP_LOG_INLINE=1: in line always
-                   background=not lockstep and not os.environ.get("TELEOP_LOG_INLINE"))
+                   metadata=log_metadata(scenario), background=log_writer(scenario))
     node: StationNode | None = None
     sink: Any = None
     try:

@@ -92,6 +92,8 @@ file (each uses its part). Its tables and keys, with units and defaults (the def
     chunk_size = 262144      # MCAP chunk [bytes] (each closed chunk keeps an index entry
                              # in memory until the footer: few, large chunks keep it flat)
     flush_interval = 0.5     # realtime runs: a chunk at least this often [s]
+    writer = "auto"          # who writes the chunks: "process", "thread", "inline"; auto:
+                             # a writer process in real time, in line in lockstep
 
 Every number has a lower and an upper bound (the field's metadata; see each
 dataclass). Every mistake (unknown key, wrong type, out-of-range value, rates that do
@@ -349,10 +351,17 @@ class TransportConfig:
 
 @dataclass(frozen=True)
 class LogConfig:
-    """``[log]``: MCAP chunking."""
+    """``[log]``: MCAP chunking, and where the station's chunks are written.
+
+    ``writer``: ``"process"`` finishes, compresses and writes the chunks in a writer
+    process (:mod:`teleop.common.runtime.mcapsink`), ``"thread"`` on a writer thread,
+    ``"inline"`` on the control thread; ``"auto"``: a writer process in real time, in
+    line in lockstep (stepping back to back, nothing waits for a chunk there).
+    """
 
     chunk_size: int = field(default=1 << 18, metadata={"lo": 1024, "hi": 1 << 26})
     flush_interval: float = _f(0.5, lo=1e-3, hi=3600.0, doc="[s]")
+    writer: Literal["auto", "process", "thread", "inline"] = "auto"
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,169 @@
+"""Tests of McapLog(background="process"): the writer process of teleop.common.runtime.mcapsink.
+
+Real child processes, real pipes, real MCAP files read back.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from teleop.common.runtime.mcaplog import McapLog, McapLogError, is_complete, read_messages, read_metadata
+
+MS = 1_000_000  # [ns]
+
+
+def _write_stream(log: McapLog) -> None:
+    """Several chunks, two topics, one out of time order, metadata and a flush mid-stream."""
+    log.add_topic("/a", {"t": "number", "x": "array"})
+    log.add_topic("/b", {"t": "number", "s": "string"})
+    for k in range(600):
+        log.write("/a", 10 * k, {"t": k * 1e-3, "x": np.arange(3.0) * k})
+        if k % 7 == 0:
+            log.write("/b", 10 * k - 5 if k else 3, {"t": k * 1e-3, "s": "e" * (k % 13)})
+        if k == 250:
+            log.add_metadata("mid", {"k": str(k)})
+        if k == 400:
+            log.flush()
+
+
+def test_the_writer_process_writes_the_in_line_logs_bytes(tmp_path: Path) -> None:
+    """The same calls give the same file in line, on a writer thread and in a writer process."""
+    files = {}
+    for background in (False, "thread", "process"):
+        path = tmp_path / f"{background}.mcap"
+        with McapLog(path, chunk_size=2048, flush_interval_s=None, metadata={"m": {"k": "v"}},
+                     background=background, queue_limit=100) as log:
+            _write_stream(log)
+        files[background] = path.read_bytes()
+    assert files[False] == files["thread"] == files["process"]
+    assert is_complete(tmp_path / "process.mcap")
+    assert len(list(read_messages(tmp_path / "process.mcap"))) == 600 + 86
+    assert read_metadata(tmp_path / "process.mcap") == {"m": {"k": "v"}, "mid": {"k": "250"}}
+
+
+def test_flush_puts_every_message_in_the_file_while_it_is_open(tmp_path: Path) -> None:
+    path = tmp_path / "open.mcap"
+    log = McapLog(path, chunk_size=1 << 20, flush_interval_s=None, background="process")
+    try:
+        log.add_topic("/a", {"t": "number"})
+        for k in range(50):
+            log.write("/a", k * MS, {"t": k * 1e-3})
+        log.flush()
+        assert [m.data["t"] for m in read_messages(path)] == [k * 1e-3 for k in range(50)]
+        assert not is_complete(path)
+    finally:
+        log.close()
+    assert is_complete(path)
+
+
+def test_writer_process_errors_name_what_failed(tmp_path: Path) -> None:
+    # a file that cannot be created: the writer's own error, at construction
+    with pytest.raises(McapLogError, match="did not start.*FileNotFoundError"):
+        McapLog(tmp_path / "no" / "such" / "dir.mcap", background="process")
+    with pytest.raises(McapLogError, match="background must be"):
+        McapLog(tmp_path / "x.mcap", background="elsewhere")  # type: ignore[arg-type]
+    # the caller's checks still run on the caller's side, before anything is sent
+    with McapLog(tmp_path / "y.mcap", background="process") as log:
+        log.add_topic("/a", {"t": "number"})
+        with pytest.raises(McapLogError, match="payload fields differ"):
+            log.write("/a", 0, {"t": 0.0, "u": 1.0})
+        with pytest.raises(McapLogError, match="already added"):
+            log.add_topic("/a", {"t": "integer"})
+    with pytest.raises(McapLogError, match="closed"):
+        log.write("/a", 0, {"t": 0.0})
+
+
+def test_a_dead_writer_process_is_raised_by_the_callers_next_call(tmp_path: Path) -> None:
+    """The writer killed under the log: the caller's next call says so (nothing is silently lost)."""
+    log = McapLog(tmp_path / "x.mcap", flush_interval_s=None, background="process")
+    log.add_topic("/a", {"t": "number"})
+    log.write("/a", 0, {"t": 0.0})
+    os.kill(log._proc.pid, signal.SIGKILL)  # noqa: SLF001
+    with pytest.raises(McapLogError, match="writer process failed.*exit status -9"):
+        for k in range(1, 10_000):
+            log.write("/a", k, {"t": float(k)})
+            if k % 100 == 0:
+                log.flush()
+    log.close()  # ends quietly: the error was raised once
+    with pytest.raises(McapLogError, match="closed"):
+        log.write("/a", 0, {"t": 0.0})
+
+
+_STATION = """
+import sys, time
+from teleop.common.runtime.mcaplog import McapLog
+log = McapLog(sys.argv[1], chunk_size=1 << 20, flush_interval_s=0.5, background="process",
+              metadata={"station": {"role": "slave"}})
+log.add_topic("/slave/state", {"t": "number", "seq": "integer"})
+print("ready", flush=True)
+seq = 0
+while True:
+    now = time.time_ns()
+    log.write("/slave/state", now, {"t": now * 1e-9, "seq": seq})
+    seq += 1
+    time.sleep(0.001)
+"""
+
+
+def test_a_killed_station_leaves_every_message_it_handed_over(tmp_path: Path) -> None:
+    """SIGKILL of the writing process: the writer process sees its input end, finishes the
+    open chunk with everything it was handed and closes the file without a summary (the
+    file says the log did not end in order); the loss is the sender's poll, not a chunk."""
+    path = tmp_path / "killed.mcap"
+    proc = subprocess.Popen([sys.executable, "-c", _STATION, str(path)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None and proc.stdout.readline().strip() == "ready"
+        time.sleep(1.2)
+        killed_ns = time.time_ns()
+        os.kill(proc.pid, signal.SIGKILL)
+        assert proc.wait(timeout=10) == -signal.SIGKILL
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    deadline = time.monotonic() + 10
+    while not _no_writer_holds(path) and time.monotonic() < deadline:
+        time.sleep(0.05)  # the orphaned writer ends the file on its own
+    assert not is_complete(path)
+    assert read_metadata(path) == {"station": {"role": "slave"}}
+    msgs = list(read_messages(path))
+    assert [m.data["seq"] for m in msgs] == list(range(len(msgs)))  # a clean prefix
+    assert len(msgs) > 500
+    # the 0.5 s chunk timer alone would lose up to 0.5 s; the writer kept everything handed over
+    assert killed_ns - msgs[-1].log_time_ns < 0.1e9, f"lost {(killed_ns - msgs[-1].log_time_ns) * 1e-9:.3f} s"
+
+
+def _no_writer_holds(path: Path) -> bool:
+    """True once no process holds ``path`` open for writing (the orphaned writer is done)."""
+    for pid in os.listdir("/proc"):
+        if not pid.isdigit():
+            continue
+        try:
+            for fd in os.listdir(f"/proc/{pid}/fd"):
+                if os.readlink(f"/proc/{pid}/fd/{fd}") == str(path):
+                    return False
+        except OSError:
+            continue
+    return True
+
+
+def test_ctrl_c_to_the_process_group_does_not_end_the_log(tmp_path: Path) -> None:
+    """SIGINT and SIGTERM reach the writer too when sent to a process group; it ignores
+    them and the owner still closes the log in order."""
+    log = McapLog(tmp_path / "x.mcap", flush_interval_s=None, background="process")
+    log.add_topic("/a", {"t": "number"})
+    log.write("/a", 0, {"t": 0.0})
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        os.kill(log._proc.pid, sig)  # noqa: SLF001
+    time.sleep(0.2)
+    log.write("/a", 1, {"t": 1.0})
+    log.close()
+    assert is_complete(tmp_path / "x.mcap")
+    assert [m.data["t"] for m in read_messages(tmp_path / "x.mcap")] == [0.0, 1.0]
