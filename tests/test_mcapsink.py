@@ -167,3 +167,21 @@ def test_ctrl_c_to_the_process_group_does_not_end_the_log(tmp_path: Path) -> Non
     log.close()
     assert is_complete(tmp_path / "x.mcap")
     assert [m.data["t"] for m in read_messages(tmp_path / "x.mcap")] == [0.0, 1.0]
+
+
+def test_log_writer_key_picks_the_writer(monkeypatch: pytest.MonkeyPatch) -> None:
+    from teleop.common.errors import ConfigError
+    from teleop.common.runtime.process import log_writer
+    from teleop.common.runtime.scenario import load_scenario
+
+    monkeypatch.delenv("TELEOP_LOG_INLINE", raising=False)
+    rt = 'scenario.clock="realtime"'
+    assert log_writer(load_scenario(None, [rt])) == "process"
+    assert log_writer(load_scenario(None, [])) is False  # lockstep: in line
+    assert log_writer(load_scenario(None, [rt, 'log.writer="thread"'])) == "thread"
+    assert log_writer(load_scenario(None, ['log.writer="process"'])) == "process"
+    monkeypatch.setenv("TELEOP_LOG_INLINE", "1")
+    assert log_writer(load_scenario(None, [rt])) is False
+    with pytest.raises(ConfigError) as exc:
+        load_scenario(None, ['log.writer="disk"'])
+    assert exc.value.key == "log.writer"
