@@ -61,7 +61,9 @@ class WriterProcess:
     def __init__(self, path: Path, options: dict[str, Any]) -> None:
         self._proc = subprocess.Popen(
             [sys.executable, "-m", "teleop.common.runtime.mcapsink", str(path), json.dumps(options)],
-            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, close_fds=True,
+            # stderr: the station's own (a traceback of the writer shows where the station's does;
+            # a pipe nobody reads could fill and stop the writer)
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=None, close_fds=True,
             bufsize=0)  # unbuffered: a read returns what has arrived
         assert self._proc.stdin is not None and self._proc.stdout is not None
         try:
@@ -94,8 +96,7 @@ class WriterProcess:
 
     def _exit_text(self) -> str:
         rc = self._proc.wait()
-        err = self._proc.stderr.read().decode(errors="replace").strip() if self._proc.stderr else ""
-        return f"the log's writer process ended (exit status {rc})" + (f": {err.splitlines()[-1]}" if err else "")
+        return f"the log's writer process ended (exit status {rc}; its traceback, if any, is on standard error)"
 
     def failure(self) -> str:
         """Why the writer stopped taking messages (after a send failed)."""
@@ -134,7 +135,7 @@ class WriterProcess:
 
     def abandon(self) -> None:
         """Closes the pipe (the writer then ends the file without its summary) and waits."""
-        for stream in (self._proc.stdin, self._proc.stdout, self._proc.stderr):
+        for stream in (self._proc.stdin, self._proc.stdout):
             if stream is not None:
                 try:
                     stream.close()
