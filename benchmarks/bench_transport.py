@@ -40,7 +40,12 @@ With ``--tls`` (issue 10) it prints instead, in one run:
    machine RSS rises in steps after long stalls (a burst of packets raises the
    allocators' high-water mark) and stays flat between them.
 
-Usage: ``.venv/bin/python benchmarks/bench_transport.py [--seconds 10] [--rounds 4] [--tls [--minutes 10]]``
+``--log-writers process,thread`` runs the real-time phase once per value of the stations'
+``log.writer`` (default ``auto``: the writer process); ``--rt-priority N`` runs it with
+``TELEOP_RT_PRIORITY=N`` (``SCHED_FIFO``).
+
+Usage: ``.venv/bin/python benchmarks/bench_transport.py [--seconds 10] [--rounds 4] [--rt-priority N]
+[--log-writers auto] [--tls [--minutes 10]]``
 """
 
 from __future__ import annotations
@@ -280,6 +285,47 @@ def bench_tls(args: argparse.Namespace, tmp: Path) -> None:
     (tmp / "memory.json").write_text(json.dumps({r: m.tolist() for r, m in mem.items()}))
 
 
+def realtime_phase(args: argparse.Namespace, tmp: Path, writer: str, targets: list[str]) -> None:
+    """Both ideal stations at 1 kHz in real time (``log.writer`` = ``writer``): delivery
+    lateness, deadline misses, step times, the latest step start."""
+    ov = [f"scenario.duration={args.seconds}", 'scenario.clock="realtime"', "slave.rate=1000", "slave.substep=5e-5",
+          'channel.master_to_slave.delay={kind="constant", d=0.05}',
+          'channel.slave_to_master.delay={kind="constant", d=0.05}', f'log.writer="{writer}"']
+    out = Path(tempfile.mkdtemp(prefix=f"rt-{writer}-", dir=tmp))
+    env = {"TELEOP_RT_PRIORITY": str(args.rt_priority)} if args.rt_priority is not None else {}
+    before = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    load0 = os.getloadavg()[0]
+    try:
+        rc_m, rc_s, text = run_pair(None, ov + loopback_overrides(free_port(), f"teleop/bench-{uuid.uuid4().hex[:6]}"),
+                                    out, timeout_s=args.seconds * 3 + 60)
+    finally:
+        for k, v in before.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    assert rc_m == 0 and rc_s == 0, text
+    fifo = f", SCHED_FIFO {args.rt_priority}" if args.rt_priority is not None else ""
+    print(f"real time, log writer {writer!r}{fifo} (load average {load0:.2f} before, {os.getloadavg()[0]:.2f} after):")
+    for role in ("master", "slave"):
+        rx = read_topic_arrays(out / f"{role}.mcap", "/channel/rx")
+        late = rx["lateness"][rx["event"] == "delivered"].astype(float)
+        loop = json.loads((out / f"{role}.json").read_text())["loop"]
+        lp = read_topic_arrays(out / f"{role}.mcap", "/loop")
+        stall = float(np.max(lp["period_error"])) * 1000.0  # periods at 1 kHz
+        print(f"  delivery lateness at {role:6s} ({len(late)} packets): {pct(late)}   within 1 ms: "
+              f"{np.mean(late <= 1e-3) * 100:.3f} %")
+        print(f"  real-time {role:6s}: {loop['steps']} steps, deadline misses {loop['deadline_misses']} "
+              f"({loop['deadline_miss_ratio'] * 100:.3f} %), step time p50 {loop['step_time_p50_s'] * 1e6:.0f} us "
+              f"p99 {loop['step_time_p99_s'] * 1e6:.0f} us, step CPU p50 {loop['step_cpu_p50_s'] * 1e6:.0f} us "
+              f"p99 {loop['step_cpu_p99_s'] * 1e6:.0f} us, latest step start {stall:.1f} periods late")
+        targets.append(f"ideal {role:6s} 1 kHz real time, log writer {writer!r}{fifo}: deadline misses "
+                       f"{loop['deadline_miss_ratio'] * 100:.3f} % vs <= 0.05 %: "
+                       f"{_verdict(loop['deadline_miss_ratio'] <= 5e-4)}; latest step start "
+                       f"{stall:.1f} periods late vs <= 5: {_verdict(stall <= 5.0)}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=10.0)
@@ -288,6 +334,10 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=4,
                     help="alternating rounds of the latency comparison (station vs bare Zenoh; with --tls: "
                          "plaintext vs TLS)")
+    ap.add_argument("--rt-priority", type=int, default=None, metavar="N",
+                    help="real-time phase: the stations with TELEOP_RT_PRIORITY=N (SCHED_FIFO where allowed)")
+    ap.add_argument("--log-writers", default="auto",
+                    help="real-time phase: the stations' log.writer values, run side by side (e.g. process,thread)")
     ap.add_argument("--peer", nargs=5, help=argparse.SUPPRESS)
     ap.add_argument("--bare-peer", nargs=5, help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -324,28 +374,9 @@ def main() -> None:
         targets.append(f"latency to {role:6s} vs bare Zenoh: x{r50:.2f} p50, x{r99:.2f} p99 vs <= 1.3x: "
                        f"{_verdict(r50 <= 1.3 and r99 <= 1.3)}")
 
-    # 2.-3. real-time run at 1 kHz both ways, constant 50 ms delay
-    ov = [f"scenario.duration={args.seconds}", 'scenario.clock="realtime"', "slave.rate=1000", "slave.substep=5e-5",
-          'channel.master_to_slave.delay={kind="constant", d=0.05}',
-          'channel.slave_to_master.delay={kind="constant", d=0.05}']
-    rc_m, rc_s, text = run_pair(None, ov + loopback_overrides(free_port(), f"teleop/bench-{uuid.uuid4().hex[:6]}"),
-                                tmp / "rt", timeout_s=args.seconds * 3 + 60)
-    assert rc_m == 0 and rc_s == 0, text
-    for role in ("master", "slave"):
-        rx = read_topic_arrays(tmp / "rt" / f"{role}.mcap", "/channel/rx")
-        late = rx["lateness"][rx["event"] == "delivered"].astype(float)
-        loop = json.loads((tmp / "rt" / f"{role}.json").read_text())["loop"]
-        lp = read_topic_arrays(tmp / "rt" / f"{role}.mcap", "/loop")
-        stall = float(np.max(lp["period_error"])) * 1000.0  # periods at 1 kHz
-        print(f"delivery lateness at {role:6s} ({len(late)} packets): {pct(late)}   within 1 ms: "
-              f"{np.mean(late <= 1e-3) * 100:.3f} %")
-        print(f"real-time {role:6s}: {loop['steps']} steps, deadline misses {loop['deadline_misses']} "
-              f"({loop['deadline_miss_ratio'] * 100:.3f} %), step time p50 {loop['step_time_p50_s'] * 1e6:.0f} us "
-              f"p99 {loop['step_time_p99_s'] * 1e6:.0f} us, step CPU p50 {loop['step_cpu_p50_s'] * 1e6:.0f} us "
-              f"p99 {loop['step_cpu_p99_s'] * 1e6:.0f} us, latest step start {stall:.1f} periods late")
-        targets.append(f"ideal {role:6s} 1 kHz real time: deadline misses {loop['deadline_miss_ratio'] * 100:.3f} % "
-                       f"vs <= 0.05 %: {_verdict(loop['deadline_miss_ratio'] <= 5e-4)}; latest step start "
-                       f"{stall:.1f} periods late vs <= 5: {_verdict(stall <= 5.0)}")
+    # 2.-3. real-time run at 1 kHz both ways, constant 50 ms delay, once per log writer
+    for writer in [w for w in args.log_writers.split(",") if w]:
+        realtime_phase(args, tmp, writer, targets)
 
     # 4. lockstep throughput
     ov = [f"scenario.duration={args.seconds}", 'scenario.clock="lockstep"']
