@@ -27,8 +27,9 @@ each run is printed beside its figures; on a loaded machine the wall-clock figur
 
 The headline (issue 15): ``.venv/bin/python benchmarks/bench_arm.py --duration 60 --rates 1000``.
 ``--rt-priority N`` runs the station processes with ``TELEOP_RT_PRIORITY=N``
-(``SCHED_FIFO``, where the OS allows); ``--pin`` pins the master's loop to CPU 0 and the
-slave's to CPU 1.
+(``SCHED_FIFO``, where the OS allows; without it the scenario's ``rt_priority``, 10 by
+default; ``--rt-priority 0``: normal scheduling); ``--pin`` pins the master's loop to
+CPU 0 and the slave's to CPU 1.
 
 ``--kernels numpy,native`` (the default) runs every part once per value of the
 stations' ``kernel`` option, side by side: the numpy reference path of the MPSMC and

@@ -42,7 +42,8 @@ With ``--tls`` (issue 10) it prints instead, in one run:
 
 ``--log-writers process,thread`` runs the real-time phase once per value of the stations'
 ``log.writer`` (default ``auto``: the writer process); ``--rt-priority N`` runs it with
-``TELEOP_RT_PRIORITY=N`` (``SCHED_FIFO``).
+``TELEOP_RT_PRIORITY=N`` (without it: the scenario's ``rt_priority``, 10 by default;
+0: normal scheduling).
 
 Usage: ``.venv/bin/python benchmarks/bench_transport.py [--seconds 10] [--rounds 4] [--rt-priority N]
 [--log-writers auto] [--tls [--minutes 10]]``

@@ -46,10 +46,20 @@ def test_lockstep_same_seed_identical_logs_and_equal_to_inprocess(station_pair, 
     assert rep["channel"]["dropped"] > 0 and rep["channel"]["rejected"] == 0
 
 
-def test_realtime_run_holds_its_rates(station_pair, tmp_path: Path) -> None:
+def _fifo_allowed() -> bool:
+    """Whether a process here may take SCHED_FIFO (tried in a child, so this one keeps its own)."""
+    probe = "import os; os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))"
+    return subprocess.run([sys.executable, "-c", probe], capture_output=True).returncode == 0
+
+
+def test_realtime_run_holds_its_rates(station_pair, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv("TELEOP_RT_PRIORITY", raising=False)  # the default, scenario.rt_priority = 10
     out = station_pair([*SHORT_PRESS, "scenario.duration=3.0", 'scenario.clock="realtime"'], tmp_path / "rt")
+    fifo = _fifo_allowed()
     for role, rate in (("master", 1000), ("slave", 250)):
         loop = json.loads((out / f"{role}.json").read_text())["loop"]
+        # the loops ask for SCHED_FIFO 10 by default and get it where the OS allows
+        assert loop["scheduling"] == ("SCHED_FIFO 10" if fifo else "normal"), loop
         assert loop["steps"] == 3 * rate
         assert loop["steps_per_s"] == pytest.approx(rate, rel=0.01)
         # Deadline misses measured on this 2-core machine stay rare (the benchmark
@@ -68,6 +78,24 @@ def _spawn(role: str, overrides: list[str], out: Path, extra_env: dict | None = 
         cmd += ["--set", o]
     env = dict(os.environ, PYTHONUNBUFFERED="1", **(extra_env or {}))
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+
+
+def test_rt_priority_from_the_scenario_or_the_environment(monkeypatch: pytest.MonkeyPatch) -> None:
+    from teleop.common.errors import ConfigError
+    from teleop.common.runtime.drivers import rt_priority
+
+    monkeypatch.delenv("TELEOP_RT_PRIORITY", raising=False)
+    assert rt_priority(make_scenario()) == 10
+    assert rt_priority(make_scenario("scenario.rt_priority=0")) == 0
+    monkeypatch.setenv("TELEOP_RT_PRIORITY", "30")
+    assert rt_priority(make_scenario("scenario.rt_priority=0")) == 30
+    for bad in ("x", "99", "-1"):
+        monkeypatch.setenv("TELEOP_RT_PRIORITY", bad)
+        with pytest.raises(ConfigError, match="TELEOP_RT_PRIORITY"):
+            rt_priority(make_scenario())
+    with pytest.raises(ConfigError) as exc:
+        make_scenario("scenario.rt_priority=99")
+    assert exc.value.key == "scenario.rt_priority"
 
 
 def test_killed_master_slave_watchdog_holds_and_logs_stay_readable(tmp_path: Path) -> None:

@@ -15,9 +15,12 @@
   The cyclic garbage collector is off inside the loop (everything built before it is
   frozen out of its reach) and runs its youngest generation in the slack after a
   step every :data:`GC_EVERY` steps, so a collection never lands inside a step.
-  ``TELEOP_RT_PRIORITY=N`` (environment) asks Linux for ``SCHED_FIFO`` priority N for
-  the loop's thread and N-1 for its log's writer thread (where allowed; a warning
-  otherwise), so other processes on the machine no longer delay its wake-ups;
+  ``scenario.rt_priority`` (default 10; ``TELEOP_RT_PRIORITY=N`` in the environment
+  overrides it) asks Linux for ``SCHED_FIFO`` priority N for the loop's thread and
+  N-1 for its log's sender thread (where allowed; a warning otherwise; 0: normal
+  scheduling), so other processes on the machine no longer delay its wake-ups, as
+  real-time robot controllers do (ros2_control's controller manager asks for
+  ``SCHED_FIFO`` 50 the same way);
   ``TELEOP_CPUS_MASTER=0`` / ``TELEOP_CPUS_SLAVE=1`` (comma-separated CPU numbers) pin
   the loop's thread to those CPUs (its caches stay warm between steps).
 - :class:`LockstepInbox` is shared by the lockstep loop and the in-process runner
@@ -37,8 +40,9 @@ from typing import Any
 import numpy as np
 from teleop.channel.clock_sync import TimeBase
 from teleop.channel.transport import Transport
-from teleop.common.errors import TeleopError
+from teleop.common.errors import ConfigError, TeleopError
 from teleop.common.runtime.node import StationNode
+from teleop.common.scenario.config import Scenario
 from teleop.common.wire.messages import Message
 
 __all__ = ["LockstepInbox", "LockstepTimeout", "LogHistogram", "LoopStats", "StartMissed", "lockstep_loop",
@@ -126,6 +130,8 @@ class LoopStats:
         period_errors: distribution of |start of each step minus its target| [s] (real time).
         cpu_times: distribution of each step's CPU time on the loop's thread [s] (real time).
         waits: time spent waiting for the peer [s] (lockstep).
+        scheduling: the loop thread's scheduling (real time): ``"SCHED_FIFO N"``, or
+            ``"normal"`` (not asked, or not granted: the log says why).
     """
 
     steps: int = 0
@@ -136,6 +142,7 @@ class LoopStats:
     cpu_times: LogHistogram = field(default_factory=LogHistogram)
     waits: float = 0.0
     cpu_s: float = 0.0
+    scheduling: str = "normal"
 
     def as_dict(self) -> dict[str, Any]:
         st, pe = self.step_times, self.period_errors
@@ -147,7 +154,8 @@ class LoopStats:
                 "period_jitter_max_s": pe.max, "wait_s": self.waits,
                 "step_cpu_p50_s": self.cpu_times.quantile(0.5), "step_cpu_p99_s": self.cpu_times.quantile(0.99),
                 "step_cpu_mean_s": self.cpu_s / max(1, self.steps),
-                "steps_per_s": self.steps / self.wall_s if self.wall_s > 0 else 0.0}
+                "steps_per_s": self.steps / self.wall_s if self.wall_s > 0 else 0.0,
+                "scheduling": self.scheduling}
 
 
 def n_steps(node: StationNode) -> int:
@@ -213,28 +221,50 @@ GC_EVERY = 64
 _log = logging.getLogger(__name__)
 
 
-def _realtime_priority(node: StationNode) -> None:
-    """``SCHED_FIFO`` at the priority in ``TELEOP_RT_PRIORITY`` for the loop's thread, and
-    one below it for the log's background writer (a writer preempted while it holds the
-    GIL would stall the loop), when set and allowed."""
+def rt_priority(scenario: Scenario) -> int:
+    """The real-time loop's ``SCHED_FIFO`` priority: ``TELEOP_RT_PRIORITY`` if set, else
+    ``scenario.rt_priority`` (0: normal scheduling).
+
+    Raises:
+        ConfigError: ``TELEOP_RT_PRIORITY`` is not an integer in 0..98.
+    """
+    env = os.environ.get("TELEOP_RT_PRIORITY", "")
+    if not env:
+        return scenario.scenario.rt_priority
+    try:
+        p = int(env)
+    except ValueError:
+        p = -1
+    if not 0 <= p <= 98:
+        raise ConfigError("TELEOP_RT_PRIORITY", f"must be an integer in 0..98, got {env!r}")
+    return p
+
+
+def _realtime_priority(node: StationNode) -> str:
+    """``SCHED_FIFO`` at :func:`rt_priority` for the loop's thread, and one below it for
+    the log's background sender or writer thread (a thread preempted while it holds the
+    GIL would stall the loop), where allowed; CPU affinity from ``TELEOP_CPUS_ROLE``.
+    Returns the loop thread's scheduling (:attr:`LoopStats.scheduling`)."""
     cpus = os.environ.get(f"TELEOP_CPUS_{node.role.upper()}", "")
     if cpus:
         try:
             os.sched_setaffinity(0, {int(c) for c in cpus.split(",")})
         except (AttributeError, OSError, ValueError) as exc:
             _log.warning("TELEOP_CPUS_%s=%s: affinity not set (%s)", node.role.upper(), cpus, exc)
-    prio = os.environ.get("TELEOP_RT_PRIORITY", "")
-    if not prio:
-        return
+    p = rt_priority(node.scenario)
+    if not p:
+        return "normal"
     try:
-        p = int(prio)
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(p))
         log = node.recorder.log
         tid = getattr(log, "writer_thread_id", None) if log is not None else None
         if tid is not None:
             os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(max(1, p - 1)))
+        return f"SCHED_FIFO {p}"
     except (AttributeError, OSError, ValueError) as exc:
-        _log.warning("TELEOP_RT_PRIORITY=%s: no real-time priority (%s)", prio, exc)
+        _log.warning("%s: SCHED_FIFO %d not granted, normal scheduling (%s; set scenario.rt_priority = 0 "
+                     "to not ask)", node.role, p, exc)
+        return "normal"
 
 
 def _wait_polling(transport: Transport, node: StationNode, clock: Any, start: int, until: int) -> None:
@@ -279,7 +309,7 @@ def realtime_loop(node: StationNode, transport: Transport, *, time_base: TimeBas
     gc_was_on = gc.isenabled()
     gc.disable()
     _fine_timer_slack()
-    _realtime_priority(node)
+    stats.scheduling = _realtime_priority(node)
     # The interpreter's switch interval stays at CPython's 5 ms: measured with
     # tests/test_processes.py's real-time run on the loaded 2-core machine, 0.1 ms gave
     # 9-22 % deadline misses in 5 of 6 runs, 5 ms none over 5 % in 6 of 6 (the

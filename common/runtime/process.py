@@ -96,8 +96,10 @@ def run_station(role: str, scenario: Scenario, out_dir: str | Path,
         channel counters, watchdog trips.
     """
     from teleop.channel.transport import ZenohTransport
-    from teleop.common.runtime.drivers import lockstep_loop, realtime_loop
+    from teleop.common.runtime.drivers import lockstep_loop, realtime_loop, rt_priority
     from teleop.common.runtime.node import StationNode
+
+    rt_priority(scenario)  # a bad TELEOP_RT_PRIORITY fails here, before anything starts
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -12,6 +12,8 @@ file (each uses its part). Its tables and keys, with units and defaults (the def
     clock = "lockstep"       # "lockstep" (deterministic) | "realtime" (wall clock)
     dof = 1                  # Cartesian degrees of freedom, 1..3
     allow_unstable = false   # let a tuning that fails the Llewellyn check start
+    rt_priority = 10         # real time: SCHED_FIFO priority of the loops where allowed
+                             # (CAP_SYS_NICE; a warning otherwise); 0: normal scheduling
 
     [impedance]              # the tuning of (4.5) and (4.10), shared by both stations
     Mm = 0.2   # master mass [kg]          Dm = 20.0  # master damping [Ns/m]
@@ -154,6 +156,9 @@ class ScenarioInfo:
     clock: Literal["lockstep", "realtime"] = "lockstep"
     dof: int = field(default=1, metadata={"lo": 1, "hi": 3})
     allow_unstable: bool = False
+    #: real time: ``SCHED_FIFO`` priority of each station's loop thread where the OS
+    #: allows it (its log's sender thread one below); 0: normal scheduling
+    rt_priority: int = field(default=10, metadata={"lo": 0, "hi": 98})
 
 
 @dataclass(frozen=True)
