@@ -73,7 +73,11 @@ class WriterProcess:
         self._fd = self._proc.stdin.fileno()
         self._replies = msgpack.Unpacker(self._proc.stdout, raw=False)
         self._pack = msgpack.Packer(use_bin_type=True).pack
-        self._reply()  # the writer's file is open (or its error)
+        try:
+            self._reply()  # the writer's file is open (or its error)
+        except BaseException:
+            self.abandon()
+            raise
 
     @property
     def pid(self) -> int:
