@@ -83,3 +83,24 @@ def veth_namespaces(names: tuple[str, str], veths: tuple[str, str], addrs: tuple
         subprocess.run(["ip", "link", "del", veths[0]], capture_output=True)  # if not moved yet
         for ns in names:
             subprocess.run(["ip", "netns", "del", ns], capture_output=True)
+
+
+def run_and_sigkill(code: str, path, seconds: float) -> int:
+    """Runs ``python -c code path``, waits for its "ready" line and ``seconds`` more,
+    SIGKILLs it; returns the wall clock of the kill [ns]."""
+    import signal
+    import sys
+    import time
+
+    proc = subprocess.Popen([sys.executable, "-c", code, str(path)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None and proc.stdout.readline().strip() == "ready"
+        time.sleep(seconds)
+        killed_ns = time.time_ns()
+        os.kill(proc.pid, signal.SIGKILL)
+        assert proc.wait(timeout=10) == -signal.SIGKILL
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    return killed_ns

@@ -4,15 +4,13 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import signal
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from _support import run_and_sigkill
 from mcap.reader import make_reader
 from teleop.common.errors import TeleopError
 from teleop.common.runtime.mcaplog import (
@@ -325,19 +323,7 @@ def test_sigkilled_writer_loses_under_one_second(tmp_path: Path) -> None:
     finished chunk. The chunk size (1 MiB) is never reached, so only the 0.5 s timer
     can have finished chunks."""
     path = tmp_path / "killed.mcap"
-    proc = subprocess.Popen(
-        [sys.executable, "-c", _CHILD, str(path)], stdout=subprocess.PIPE, text=True
-    )
-    try:
-        assert proc.stdout is not None and proc.stdout.readline().strip() == "ready"
-        time.sleep(1.5)
-        killed_ns = time.time_ns()
-        os.kill(proc.pid, signal.SIGKILL)
-        assert proc.wait(timeout=10) == -signal.SIGKILL
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+    killed_ns = run_and_sigkill(_CHILD, path, 1.5)
     assert not is_complete(path)
     assert read_metadata(path) == {"station": {"role": "slave"}}
     msgs = list(read_messages(path))

@@ -7,13 +7,13 @@ from __future__ import annotations
 
 import os
 import signal
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from _support import run_and_sigkill
 from teleop.common.runtime.mcaplog import McapLog, McapLogError, is_complete, read_messages, read_metadata
 
 MS = 1_000_000  # [ns]
@@ -117,17 +117,7 @@ def test_a_killed_station_leaves_every_message_it_handed_over(tmp_path: Path) ->
     open chunk with everything it was handed and closes the file without a summary (the
     file says the log did not end in order); the loss is the sender's poll, not a chunk."""
     path = tmp_path / "killed.mcap"
-    proc = subprocess.Popen([sys.executable, "-c", _STATION, str(path)], stdout=subprocess.PIPE, text=True)
-    try:
-        assert proc.stdout is not None and proc.stdout.readline().strip() == "ready"
-        time.sleep(1.2)
-        killed_ns = time.time_ns()
-        os.kill(proc.pid, signal.SIGKILL)
-        assert proc.wait(timeout=10) == -signal.SIGKILL
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+    killed_ns = run_and_sigkill(_STATION, path, 1.2)
     deadline = time.monotonic() + 10
     while not _no_writer_holds(path) and time.monotonic() < deadline:
         time.sleep(0.05)  # the orphaned writer ends the file on its own

@@ -407,8 +407,8 @@ class McapLog:
             raise
         if mode != "inline":
             self._queue = deque()
-            loop = self._sender_loop if mode == "process" else self._writer_loop
-            self._thread = threading.Thread(target=loop, name=f"mcap-writer {self._path.name}", daemon=True)
+            self._thread = threading.Thread(target=self._writer_loop, name=f"mcap-writer {self._path.name}",
+                                            daemon=True)
             self._thread.start()
 
     def _open_file(self, compression: str, profile: str) -> None:
@@ -448,8 +448,12 @@ class McapLog:
 
     # ------------------------------------------------------------ background writer
     def _writer_loop(self) -> None:
+        """The background thread: takes the queue in batches and adds each message to
+        the chunk (writer thread), or hands the batch to the writer process in one
+        msgpack call and one ``write(2)``, outside the GIL (``background="process"``)."""
         q = self._queue
         assert q is not None
+        proc = self._proc
         pop = q.popleft
         add = self._add
         lock = self._lock
@@ -461,39 +465,20 @@ class McapLog:
                 continue
             try:
                 with lock:
-                    for _ in range(_WRITER_BATCH):
-                        if not q:
-                            break
-                        add(*pop())
+                    if proc is not None:
+                        proc.send_messages([pop() for _ in range(min(len(q), _SENDER_BATCH))])
+                    else:
+                        for _ in range(min(len(q), _WRITER_BATCH)):
+                            add(*pop())
             except BaseException as exc:  # noqa: BLE001 - handed to the caller's thread
+                if proc is not None:
+                    exc = _WriterProcessFailed(proc.failure() if isinstance(exc, OSError)
+                                               else f"{type(exc).__name__}: {exc}")
                 self._error = self._failed = exc
                 q.clear()
                 return
-            time.sleep(0)  # let the control loop have the GIL between batches
-
-    def _sender_loop(self) -> None:
-        """``background="process"``: hands the queue to the writer process in batches
-        (one msgpack call and one ``write(2)``, outside the GIL, per batch)."""
-        q = self._queue
-        proc = self._proc
-        assert q is not None and proc is not None
-        pop = q.popleft
-        send = proc.send_messages
-        lock = self._lock
-        while True:
-            if not q:
-                if self._stop:
-                    return
-                time.sleep(WRITER_POLL_S)
-                continue
-            try:
-                with lock:
-                    send([pop() for _ in range(min(len(q), _SENDER_BATCH))])
-            except BaseException as exc:  # noqa: BLE001 - handed to the caller's thread
-                why = proc.failure() if isinstance(exc, OSError) else f"{type(exc).__name__}: {exc}"
-                self._error = self._failed = _WriterProcessFailed(why)
-                q.clear()
-                return
+            if proc is None:
+                time.sleep(0)  # let the control loop have the GIL between batches
 
     def _raise_writer_error(self) -> None:
         err = self._error
