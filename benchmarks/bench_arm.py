@@ -2,8 +2,8 @@
 
 Prints, on this machine, in one run:
 
-1. in process, per station and rate (no transport, MCAP log written by the
-   background writer as in the station processes): the station's ``step`` (MuJoCo
+1. in process, per station and rate (no transport, MCAP log written by a writer
+   process and handed to it after each step, as in the station processes): the station's ``step`` (MuJoCo
    plant period + MPSMC + QP), split into the controller (``MPSMC.step``), its QP share
    and the plant; the whole node step (channel, watchdog, scheme, station, encode,
    records) and its CPU time on the thread (``time.thread_time_ns``), p50 and p99 over
@@ -139,7 +139,7 @@ def bench_inprocess(rate: int, ticks: int, kernel: str = "numpy") -> dict[str, d
     sc = load_scenario(SCENARIO, RATES[rate] + [f"scenario.duration={ticks / rate + 0.1}"] + _kernel_overrides(kernel))
     pair = LoopbackPair()
     tmp = Path(tempfile.mkdtemp(prefix="bench_arm_inproc_"))
-    logs = {r: McapLog(tmp / f"{r}.mcap", chunk_size=sc.log.chunk_size, flush_interval_s=None, background=True)
+    logs = {r: McapLog(tmp / f"{r}.mcap", chunk_size=sc.log.chunk_size, flush_interval_s=None, background="process")
             for r in ("master", "slave")}
     nodes = {r: StationNode(r, sc, send=getattr(pair, r).send, schedule="stamp", log=logs[r])
              for r in ("master", "slave")}
@@ -185,6 +185,7 @@ def bench_inprocess(rate: int, ticks: int, kernel: str = "numpy") -> dict[str, d
                 fp, fm = _floors(core, scratch[role])
                 rec["floor_pin"].append(fp)
                 rec["floor_mj"].append(fm)
+                logs[role].pump()  # as the real-time loop does, after the step
     finally:
         gc.enable()
         gc.unfreeze()
@@ -258,7 +259,7 @@ def bench_components(rate: int, ticks: int, kernel: str = "numpy") -> dict[str, 
     sc = load_scenario(SCENARIO, RATES[rate] + [f"scenario.duration={ticks / rate + 0.2}"] + _kernel_overrides(kernel))
     pair = LoopbackPair()
     tmp = Path(tempfile.mkdtemp(prefix="bench_arm_parts_"))
-    logs = {r: McapLog(tmp / f"{r}.mcap", chunk_size=sc.log.chunk_size, flush_interval_s=None, background=True)
+    logs = {r: McapLog(tmp / f"{r}.mcap", chunk_size=sc.log.chunk_size, flush_interval_s=None, background="process")
             for r in ("master", "slave")}
     nodes = {r: StationNode(r, sc, send=getattr(pair, r).send, schedule="stamp", log=logs[r])
              for r in ("master", "slave")}
@@ -318,6 +319,7 @@ def bench_components(rate: int, ticks: int, kernel: str = "numpy") -> dict[str, 
                     a = acc[role]["node step"]
                     a.ns += tt() - c0
                     a.calls += 1
+                    logs[role].pump()
 
         run(20)
         for r in acc.values():

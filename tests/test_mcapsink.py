@@ -175,3 +175,28 @@ def test_log_writer_key_picks_the_writer(monkeypatch: pytest.MonkeyPatch) -> Non
     with pytest.raises(ConfigError) as exc:
         load_scenario(None, ['log.writer="disk"'])
     assert exc.value.key == "log.writer"
+
+
+_PUMPED = """
+import sys, time
+import teleop.common.runtime.mcaplog as m
+m.SENDER_POLL_S = 3600.0  # the sender thread never wakes: only pump() hands messages over
+log = m.McapLog(sys.argv[1], chunk_size=1 << 20, flush_interval_s=None, background="process")
+log.add_topic("/a", {"seq": "integer"})
+for seq in range(300):
+    log.write("/a", seq, {"seq": seq})
+    if seq % 10 == 9:
+        log.pump()  # as the real-time loop does after each step
+print("ready", flush=True)
+time.sleep(3600)
+"""
+
+
+def test_pump_hands_the_queue_over_on_the_callers_thread(tmp_path: Path) -> None:
+    """What the loop pumped is the writer's, even if the station dies the next instant."""
+    path = tmp_path / "pumped.mcap"
+    run_and_sigkill(_PUMPED, path, 0.0)
+    deadline = time.monotonic() + 10
+    while not _no_writer_holds(path) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert [m.data["seq"] for m in read_messages(path)] == list(range(300))

@@ -329,6 +329,7 @@ def _realtime_steps(node: StationNode, transport: Transport, time_base: TimeBase
     rec = node.recorder
     clock = time.perf_counter_ns
     cpu = time.thread_time_ns
+    pump = getattr(rec.log, "pump", None)
     if time_base is None:
         start = clock()
         origin = time.time_ns()
@@ -369,6 +370,8 @@ def _realtime_steps(node: StationNode, transport: Transport, time_base: TimeBase
         rec.write("/loop", (k + 1) * period, {"t": (k + 1) * period * 1e-9, "step_time": (s1 - s0) * 1e-9,
                                               "period_error": err, "deadline_miss": bool(miss),
                                               "cpu_time": (c1 - c0) * 1e-9})
+        if pump is not None:
+            pump()  # the log's bytes to its writer process, in the slack after the step
         if k % GC_EVERY == GC_EVERY - 1:
             gc.collect(0)
     stats.wall_s = (clock() - start) * 1e-9

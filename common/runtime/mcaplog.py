@@ -38,8 +38,9 @@ Background writing (``background=True``, the station processes in real time):
     drain. An error of the writer thread (e.g. a full disk) is raised by the next call.
 
 Writer process (``background="process"``, the station processes in real time):
-    as above, but the writer thread only hands the queued bytes in batches through a
-    pipe to a child process, which makes the same calls on an in-line log (the same
+    as above, but the queued bytes go in batches through a pipe to a child process
+    (the real-time loop hands them over itself in its slack after each step,
+    :meth:`McapLog.pump`; a sender thread every :data:`SENDER_POLL_S` otherwise), which makes the same calls on an in-line log (the same
     file, byte for byte) and so finishes, compresses and writes the chunks outside this
     process and its GIL. Measured (``benchmarks/bench_arm.py``): with the chunk work in
     the process, a 1 kHz arm station missed a deadline at most chunk finishes (the
@@ -290,6 +291,10 @@ class _MessageAppender:
 
 #: how often the background writer looks for queued messages [s]
 WRITER_POLL_S = 0.002
+#: how often the writer process's sender thread looks for queued messages [s]: a
+#: real-time loop hands them over itself after each step (:meth:`McapLog.pump`), so the
+#: thread wakes (and takes the GIL) rarely
+SENDER_POLL_S = 0.02
 #: messages the background writer adds before it yields the GIL to the control loop
 _WRITER_BATCH = 16
 #: most messages the sender hands to the writer process in one batch (one msgpack call
@@ -457,11 +462,12 @@ class McapLog:
         pop = q.popleft
         add = self._add
         lock = self._lock
+        poll = WRITER_POLL_S if proc is None else SENDER_POLL_S
         while True:
             if not q:
                 if self._stop:
                     return
-                time.sleep(WRITER_POLL_S)
+                time.sleep(poll)
                 continue
             try:
                 with lock:
@@ -480,6 +486,31 @@ class McapLog:
             if proc is None:
                 time.sleep(0)  # let the control loop have the GIL between batches
 
+    def pump(self) -> None:
+        """``background="process"``: hands every queued message to the writer process
+        now, on the caller's thread (one msgpack call and one ``write(2)`` per
+        :data:`_SENDER_BATCH` messages). The real-time loop calls it in its slack after
+        each step, so no other thread of the station takes the GIL inside a step to do
+        it. A no-op for the other writers (and when nothing is queued).
+
+        Raises:
+            McapLogError: the writer process had failed.
+        """
+        q, proc = self._queue, self._proc
+        if proc is None or not q:
+            return
+        if self._error is not None:
+            self._raise_writer_error()
+        pop = q.popleft
+        with self._lock:
+            try:
+                while q:
+                    proc.send_messages([pop() for _ in range(min(len(q), _SENDER_BATCH))])
+            except OSError:
+                self._error = self._failed = _WriterProcessFailed(proc.failure())
+                q.clear()
+        self._raise_writer_error()
+
     def _raise_writer_error(self) -> None:
         err = self._error
         if err is not None:
@@ -489,9 +520,13 @@ class McapLog:
             raise McapLogError(self._path, f"background writer failed: {type(err).__name__}: {err}") from err
 
     def _sync(self) -> None:
-        """Waits until the writer thread has written every queued message."""
+        """Waits until the writer thread has written every queued message (hands them
+        to the writer process itself)."""
         q = self._queue
         if q is None:
+            return
+        if self._proc is not None and self._error is None:
+            self.pump()  # under the lock: a batch of the sender thread is done too
             return
         while q and self._error is None and self._thread is not None and self._thread.is_alive():
             time.sleep(WRITER_POLL_S / 4)
@@ -657,6 +692,9 @@ class McapLog:
         q = self._queue
         assert q is not None
         self.queue_waits += 1
+        if self._proc is not None:
+            self.pump()
+            return
         while len(q) > self._queue_limit // 2 and self._error is None:
             time.sleep(WRITER_POLL_S / 4)
         self._raise_writer_error()
