@@ -745,7 +745,10 @@ class ArmCore:
         x, xd = self._tcp_now()
         R = plant.data.site_xmat[self.law._sid].reshape(3, 3)
         r = pin.log3(R @ self.R0.T)
-        e_ori = math.sqrt(r.dot(r))  # = np.linalg.norm(r), without its Python wrapper
+        r0, r1, r2 = r.tolist()
+        # |r| as OpenBLAS's ddot sums three terms (in order, no FMA: the same bits on the
+        # golden test's kernels), without a BLAS call that releases the GIL mid-step
+        e_ori = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
         c0 = time.perf_counter()
         out = self.ctrl.step(q, v, f_ext=f_ext, t=t, f_virtual=f_virtual)
         c1 = time.perf_counter()
