@@ -408,7 +408,8 @@ def bench_realtime(rate: int, seconds: float, floors: dict[str, dict[str, np.nda
         statuses = dict(zip(*np.unique(logs["/arm"]["status"], return_counts=True)))
         rest = st - arm_t["control"] - arm_t["plant"]
         print(f"  {role:6s} steps {rep['steps']}, deadline misses {rep['deadline_misses']} "
-              f"({rep['deadline_miss_ratio']:.2%}), rate {rep['steps_per_s']:.1f}/s, MPSMC statuses "
+              f"({rep['deadline_miss_ratio']:.2%}), rate {rep['steps_per_s']:.1f}/s, {rep.get('scheduling', '?')}, "
+              f"MPSMC statuses "
               f"{ {str(k): int(v) for k, v in statuses.items()} }")
         cpu = np.asarray(loop["cpu_time"]) if "cpu_time" in loop else np.full_like(st, np.nan)
         print(f"         step      {_pct(st)}   start lateness p99 {np.percentile(loop['period_error'], 99) * 1e6:.0f} us")

@@ -320,7 +320,8 @@ def realtime_phase(args: argparse.Namespace, tmp: Path, writer: str, targets: li
         print(f"  real-time {role:6s}: {loop['steps']} steps, deadline misses {loop['deadline_misses']} "
               f"({loop['deadline_miss_ratio'] * 100:.3f} %), step time p50 {loop['step_time_p50_s'] * 1e6:.0f} us "
               f"p99 {loop['step_time_p99_s'] * 1e6:.0f} us, step CPU p50 {loop['step_cpu_p50_s'] * 1e6:.0f} us "
-              f"p99 {loop['step_cpu_p99_s'] * 1e6:.0f} us, latest step start {stall:.1f} periods late")
+              f"p99 {loop['step_cpu_p99_s'] * 1e6:.0f} us, latest step start {stall:.1f} periods late, "
+              f"{loop.get('scheduling', '?')}")
         targets.append(f"ideal {role:6s} 1 kHz real time, log writer {writer!r}{fifo}: deadline misses "
                        f"{loop['deadline_miss_ratio'] * 100:.3f} % vs <= 0.05 %: "
                        f"{_verdict(loop['deadline_miss_ratio'] <= 5e-4)}; latest step start "
