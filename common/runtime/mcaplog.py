@@ -38,15 +38,17 @@ Background writing (``background=True``, the station processes in real time):
     drain. An error of the writer thread (e.g. a full disk) is raised by the next call.
 
 Writer process (``background="process"``, the station processes in real time):
-    as above, but the queued bytes go in batches through a pipe to a child process
-    (the real-time loop hands them over itself in its slack after each step,
-    :meth:`McapLog.pump`; a sender thread every :data:`SENDER_POLL_S` otherwise), which makes the same calls on an in-line log (the same
-    file, byte for byte) and so finishes, compresses and writes the chunks outside this
-    process and its GIL. Measured (``benchmarks/bench_arm.py``): with the chunk work in
-    the process, a 1 kHz arm station missed a deadline at most chunk finishes (the
-    writer thread holds the GIL for a few hundred microseconds of each); see
-    :mod:`teleop.common.runtime.mcapsink` for the protocol and what a killed station
-    leaves (the file up to the last message handed over, not closed in order).
+    the caller checks, encodes and queues as above; the queued bytes go in batches
+    through a pipe to a child process (:mod:`teleop.common.runtime.mcapsink`), which
+    makes the same calls on an in-line log (the same file, byte for byte) and so
+    finishes, compresses and writes the chunks outside this process and its GIL. The
+    real-time loop hands the queue over itself, in its slack after each step
+    (:meth:`McapLog.pump`); a sender thread does it every :data:`SENDER_POLL_S`
+    otherwise. Measured (``benchmarks/bench_arm.py --log-writers``, 1 kHz arm
+    stations, native kernel, ``SCHED_FIFO``, load 2-3): deadline misses 1.15-1.41 %
+    with the writer thread, 0.10-0.32 % with the writer process; with the file work
+    dropped altogether (an experiment) 0.01 %. A killed station leaves the file up
+    to the last message handed over, not closed in order.
 
 Non-finite floats:
     JSON has no NaN or infinity; such values are written as ``null`` (a strict JSON
