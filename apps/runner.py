@@ -67,6 +67,9 @@ def run_inprocess(scenario: Scenario, *, log_dir: str | Path | None = None,
         t0 = time.perf_counter()
         inbox = {"master": LockstepInbox(master), "slave": LockstepInbox(slave)}
         ends = {"master": n_steps(master), "slave": n_steps(slave)}
+        # each step's records written after it, as the station loops do (the same log)
+        master.recorder.defer()
+        slave.recorder.defer()
         master.publish()
         slave.publish()
         ep = {"master": pair.master, "slave": pair.slave}
@@ -79,7 +82,10 @@ def run_inprocess(scenario: Scenario, *, log_dir: str | Path | None = None,
             box.feed(ep[node.role].drain(), t_ns)
             box.admit_until(t_ns)
             node.step()
+            node.recorder.commit()
         wall = time.perf_counter() - t0
+        master.recorder.defer(False)
+        slave.recorder.defer(False)
     finally:
         for lg in logs.values():
             if lg is not None:

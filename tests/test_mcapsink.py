@@ -200,3 +200,29 @@ def test_pump_hands_the_queue_over_on_the_callers_thread(tmp_path: Path) -> None
     while not _no_writer_holds(path) and time.monotonic() < deadline:
         time.sleep(0.05)
     assert [m.data["seq"] for m in read_messages(path)] == list(range(300))
+
+
+def test_deferred_records_are_written_at_commit_in_write_order(tmp_path: Path) -> None:
+    """Recorder.defer: the real-time loop encodes a step's records after the step; the
+    log is the one immediate writes give (same records, same order)."""
+    from teleop.common.runtime.recorder import Recorder
+
+    topics = {"/a": {"t": "number"}, "/b": {"t": "number", "s": "string"}}
+    files = []
+    for defer in (False, True):
+        path = tmp_path / f"{defer}.mcap"
+        log = McapLog(path, flush_interval_s=None)
+        rec = Recorder(log, memory=True, topics=topics)
+        if defer:
+            rec.defer()
+        for k in range(20):
+            rec.write("/a", k, {"t": float(k)})
+            rec.write("/b", k, {"t": float(k), "s": str(k)})
+            if defer and k == 9:
+                assert rec.columns("/a") == {}  # nothing written before the commit
+                rec.commit()
+                assert rec.columns("/a")["t"].tolist() == [float(i) for i in range(10)]
+        rec.close()  # writes what is still deferred
+        files.append(path.read_bytes())
+        assert rec.columns("/b")["s"].tolist() == [str(k) for k in range(20)]
+    assert files[0] == files[1]

@@ -175,6 +175,20 @@ def lockstep_loop(node: StationNode, transport: Transport, *, timeout_s: float) 
     t_start = time.perf_counter()
     node.publish()
     link = node.link
+    rec = node.recorder
+    rec.defer()  # as in real time (the same log either way): each step's records after it
+    try:
+        _lockstep_steps(node, transport, inbox, steps, timeout_s, stats)
+    finally:
+        rec.defer(False)
+    stats.wall_s = time.perf_counter() - t_start
+    return stats
+
+
+def _lockstep_steps(node: StationNode, transport: Transport, inbox: LockstepInbox, steps: int, timeout_s: float,
+                    stats: LoopStats) -> None:
+    link = node.link
+    rec = node.recorder
     for _ in range(steps):
         t_ns = node.k * node.period_ns
         inbox.feed(transport.drain(), t_ns)
@@ -194,8 +208,7 @@ def lockstep_loop(node: StationNode, transport: Transport, *, timeout_s: float) 
         node.step()
         stats.step_times.add(time.perf_counter() - s0)
         stats.steps += 1
-    stats.wall_s = time.perf_counter() - t_start
-    return stats
+        rec.commit()
 
 
 def _fine_timer_slack() -> None:
@@ -314,9 +327,11 @@ def realtime_loop(node: StationNode, transport: Transport, *, time_base: TimeBas
     # tests/test_processes.py's real-time run on the loaded 2-core machine, 0.1 ms gave
     # 9-22 % deadline misses in 5 of 6 runs, 5 ms none over 5 % in 6 of 6 (the
     # forced GIL hand-overs cost the loop more than the waits they cut).
+    node.recorder.defer()  # records are encoded in the slack after each step
     try:
         return _realtime_steps(node, transport, time_base, spin_s, stats)
     finally:
+        node.recorder.defer(False)
         if gc_was_on:
             gc.enable()
 
@@ -350,6 +365,7 @@ def _realtime_steps(node: StationNode, transport: Transport, time_base: TimeBase
     for k in range(steps):
         target = start + k * period
         _wait_polling(transport, node, clock, start, target - round(spin_s * 1e9))
+        rec.commit()  # what the wait logged (packets ingested), before the busy tail
         while clock() < target:
             time.sleep(0)
         s0 = clock()
@@ -370,8 +386,9 @@ def _realtime_steps(node: StationNode, transport: Transport, time_base: TimeBase
         rec.write("/loop", (k + 1) * period, {"t": (k + 1) * period * 1e-9, "step_time": (s1 - s0) * 1e-9,
                                               "period_error": err, "deadline_miss": bool(miss),
                                               "cpu_time": (c1 - c0) * 1e-9})
+        rec.commit()  # the step's records, encoded in the slack after it
         if pump is not None:
-            pump()  # the log's bytes to its writer process, in the slack after the step
+            pump()  # the log's bytes to its writer process
         if k % GC_EVERY == GC_EVERY - 1:
             gc.collect(0)
     stats.wall_s = (clock() - start) * 1e-9

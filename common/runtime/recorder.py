@@ -60,12 +60,47 @@ class Recorder:
         self._rows: dict[str, list[Mapping[str, Any]]] = {t: [] for t in topics}
         self.topics = {t: dict(p) for t, p in topics.items()}
         self._sinks: list[Any] = []
+        #: deferred writes (:meth:`defer`), in write order; None: written at once
+        self._deferred: list[tuple[str, int, Mapping[str, Any]]] | None = None
         if log is not None:
             for topic, props in topics.items():
                 log.add_topic(topic, props)
 
     def write(self, topic: str, time_ns: int, payload: Mapping[str, Any]) -> None:
-        """Records one message on ``topic`` at run time ``time_ns``."""
+        """Records one message on ``topic`` at run time ``time_ns`` (at the next
+        :meth:`commit` while deferred)."""
+        deferred = self._deferred
+        if deferred is not None:
+            deferred.append((topic, time_ns, payload))
+            return
+        self._write(topic, time_ns, payload)
+
+    def defer(self, on: bool = True) -> None:
+        """Defers every :meth:`write` to the next :meth:`commit` (``on``), or writes what
+        is deferred and writes at once again (``on=False``).
+
+        The real-time loop defers the encoding of a step's records to its slack after
+        the step: a payload must then stay unchanged until the commit, which the loop
+        makes right after each step and each wait (the station's next step is what
+        changes its state). The same records in the same order: the same log.
+        """
+        if on:
+            if self._deferred is None:
+                self._deferred = []
+        else:
+            self.commit()
+            self._deferred = None
+
+    def commit(self) -> None:
+        """Writes the deferred records, in the order they were written."""
+        deferred = self._deferred
+        if deferred:
+            self._deferred = []
+            write = self._write
+            for topic, time_ns, payload in deferred:
+                write(topic, time_ns, payload)
+
+    def _write(self, topic: str, time_ns: int, payload: Mapping[str, Any]) -> None:
         if self.log is not None:
             self.log.write(topic, time_ns + self.log_origin_ns, payload)
         if self.memory:
@@ -87,5 +122,6 @@ class Recorder:
         return {k: np.array([r[k] for r in rows]) for k in rows[0]}
 
     def close(self) -> None:
+        self.defer(False)
         if self.log is not None:
             self.log.close()
