@@ -307,7 +307,7 @@ def realtime_phase(args: argparse.Namespace, tmp: Path, writer: str, targets: li
             else:
                 os.environ[k] = v
     assert rc_m == 0 and rc_s == 0, text
-    fifo = f", SCHED_FIFO {args.rt_priority}" if args.rt_priority is not None else ""
+    fifo = "" if args.rt_priority is None else (f", SCHED_FIFO {args.rt_priority}" if args.rt_priority else ", normal scheduling")
     print(f"real time, log writer {writer!r}{fifo} (load average {load0:.2f} before, {os.getloadavg()[0]:.2f} after):")
     for role in ("master", "slave"):
         rx = read_topic_arrays(out / f"{role}.mcap", "/channel/rx")
