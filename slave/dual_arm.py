@@ -248,6 +248,10 @@ class DualArmSlave(SlaveStation):
         P = (k["p_tool"] - k["o_c"]) @ k["R_c"]
         self.p_t_ref, self.p_g_ref = quadrant_references(self.cam.project(P)[0], w, h)
         self.tool0 = k["p_tool"].copy()
+        #: the references S_A and S_C regulate to: the tool point's and the goal centroid's
+        #: (Fig. 5.5, S_S's; from S_O's exit on, the view S_O left, :meth:`_retake`) and the
+        #: orientation the roll φ is measured from (q0's)
+        self._sa_ref = (self.p_t_ref, self.p_g_ref, self.R0)
         self.qd = np.zeros(14)
         self.t = 0.0
         self.v_m_c = np.zeros(3)
@@ -462,20 +466,35 @@ class DualArmSlave(SlaveStation):
         x = ServoInputs(R_c=k["R_c"], o_c=k["o_c"], J_c=k["J_c"], p_tool=k["p_tool"], J_tool=k["J_tool"],
                         goal=goal_v, occluder=occ_v,
                         q=self.scene.q_ref, qd=self.qd, q_lower=self.scene.lower, q_upper=self.scene.upper,
-                        q0=self.q0, v_tele=v_tele, R0_c=self.R0, p_t_ref=self.p_t_ref, p_g_ref=self.p_g_ref,
+                        q0=self.q0, v_tele=v_tele, R0_c=self._sa_ref[2], p_t_ref=self._sa_ref[0], p_g_ref=self._sa_ref[1],
                         p_o_ref=self._p_o_ref, noise_px=noise,
                         occluder_velocity=occ_vel)
         if self.trackers is not None:
             self._robust_bounds(t, k, occ_v)
         out = self.servo.step(self.fsm.state, x)
         self._last = out
+        prev = self.fsm.state
         self.fsm.step(t, self._exit_probe(out.fsm_inputs, x))
+        if self.fsm.state != prev:
+            self._retake(prev, out)
         c1 = time.perf_counter()
         self.qd = out.qd
         self.scene.step(out.qd)
         self.t = t + dt
         self._measure()
         self._timing = {"t": t, "control": c1 - c0, "plant": time.perf_counter() - c1}
+
+    def _retake(self, prev: str, out: Any) -> None:
+        """On S_O's exit (5.39): S_A and S_C regulate the tool point and the goal centroid
+        to where S_O left them (the features measured at the exit tick), not back to S_S's
+        references. Sec. 5.4.4: S_O puts the system "in a configuration that makes the
+        reactivation of the constraint unlikely"; S_A regulating back to S_S's references
+        (Sec. 5.4.2, written for its start after S_S) undoes the camera's evasive motion
+        and brings the occluder back over the tool (geometric moving occluder: 6 S_O
+        entries with S_S's references, 2 with these). The roll φ keeps q0's reference
+        (re-taking it too gave configuration A a second S_O and no S_C)."""
+        if prev == "S_O":
+            self._sa_ref = (out.p_t.copy(), out.p_g.copy(), self._sa_ref[2])
 
     def _exit_probe(self, fin: Any, x: Any) -> Any:
         """S_O's exit (5.39) asks that no occlusion constraint be active: in S_O, once the rest of
@@ -609,7 +628,7 @@ class DualArmSlave(SlaveStation):
             "a_o": 0.0 if out is None else out.a_o,
             "occluder": np.zeros(16) if out is None else _pad8(out.occluder_poly),
             "occluder_n": 0 if out is None else len(out.occluder_poly),
-            "p_t_ref": self.p_t_ref, "p_g_ref": self.p_g_ref, "p_o_ref": self._p_o_ref,
+            "p_t_ref": self._sa_ref[0], "p_g_ref": self._sa_ref[1], "p_o_ref": self._p_o_ref,
             "occlusion_active": bool(out is not None and out.occlusion_active),
             "fov_active": bool(out is not None and out.fov_active),
             "hidden_tool": sc.hidden(k["o_c"], k["p_tool"]), "hidden_goal": sc.hidden(k["o_c"], goal_top),

@@ -65,7 +65,7 @@ def test_without_the_occlusion_rows_the_tool_gets_hidden(runs):
 def test_moving_occluder_is_pushed_away_from_the_tool():
     """Fig. 5.9: the occluder slides into the tool's line of sight (3.2-5.2 s, unknown to
     the controller); the robust rows (rate_noise) and S_O keep the tool in view."""
-    on, cols = _run([], MOVING, "12.5")            # the goal at ~11.3 s
+    on, cols = _run([], MOVING, "13.5")            # the goal at ~13.0 s
     off, _ = _run(["slave.options.occlusion=false"], MOVING, "5.0")
     assert off["occluded_frames"] > 50          # the motion would hide the tool ...
     assert on["occluded_frames"] == 0           # ... the camera moves it away instead
@@ -73,6 +73,14 @@ def test_moving_occluder_is_pushed_away_from_the_tool():
     assert on["states_visited"][:3] == ["S_S", "S_A", "S_O"]
     # ... and the reach resumes as in the nominal run
     assert on["states_visited"][-1] == "S_C" and on["goal_reached"]
+    # one S_O episode while the occluder slides (3.2-5.2 s): S_O is not left while it closes
+    # in on the tool faster than the rows' rate bound ρ_v (FsmInputs.occluder_closing), and S_A
+    # regulates to the view S_O left (DualArmSlave._retake); one more when the operator drives
+    # the tool past it (6 entries with neither)
+    entries = [tr for tr in on["transitions"] if tr[2] == "S_O"]
+    assert 1 <= len(entries) <= 2, on["transitions"]
+    first_exit = next(tr[0] for tr in on["transitions"] if tr[1] == "S_O")
+    assert entries[0][0] < 3.6 and first_exit > 5.2, on["transitions"]
 
 
 @pytest.mark.parametrize("override, key", [

@@ -158,9 +158,10 @@ def test_moving_occluder_in_render_mode_with_the_derived_robust_bounds():
     assert r["occluded"] == 0 and r["fov"] == 0
     assert r["not_ok"] == 0                    # the clearance rows on, from the estimate
     assert r["states"][:3] == ["S_S", "S_A", "S_O"] and r["states"][-1] == "S_C" and r["reached"]
-    # S_O is left only when the next state's own rows would not bind (DualArmSlave._exit_probe):
-    # 4 S_O entries (11 without that check; the thesis shows one)
-    assert 1 <= r["so_entries"] <= 4, r["so_entries"]
+    # S_O is left only when the next state's own rows would not bind (DualArmSlave._exit_probe),
+    # and S_A then regulates to the view S_O left (DualArmSlave._retake): 2 S_O entries (11
+    # without the first, 4 without the second and the image operator; the thesis shows one)
+    assert 1 <= r["so_entries"] <= 2, r["so_entries"]
 
 
 def test_detector_error_is_validated():

@@ -112,3 +112,34 @@ def test_exit_band_is_the_robust_rows_at_rest_boundary():
         assert (r.value >= 0.0) == ok, (d, r.value)
         assert polygon_distance(p_t, np.array([a, b, b + [0, 40.0], a + [0, 40.0]])) == pytest.approx(d)
     assert polygon_distance(np.array([0.0, 60.0]), np.array([[-50.0, 50.0], [50.0, 50.0], [50, 90.0], [-50, 90.0]])) == 0.0
+
+
+def test_occlusion_exit_waits_while_the_occluder_closes_in_faster_than_the_rate_bound():
+    """S_O is not left while the occluder's own image motion towards the point exceeds ρ_v,
+    the unmodelled rate the robust rows (5.19) cover; at or below it (or moving away) it is."""
+    fsm = ServoFsm(FsmParams(exit_dwell=0.0), state="S_A")
+    assert fsm.step(0.0, _x(occlusion_active=True)) == "S_O"
+    assert fsm.step(0.1, _x(occluder_closing=150.0, closing_bound=140.0)) == "S_O"
+    assert fsm.step(0.2, _x(occluder_closing=140.0, closing_bound=140.0)) == "S_A"
+    fsm2 = ServoFsm(FsmParams(exit_dwell=0.0), state="S_O")
+    assert fsm2.step(0.0, _x(occluder_closing=-300.0, closing_bound=20.0)) == "S_A"
+
+
+def test_closing_speed_of_a_moving_polygon():
+    """closing_speed: the velocity of the silhouette's point nearest p along the direction to p."""
+    from teleop.common.vision.occlusion import closing_speed
+
+    sq = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0], [0.0, 10.0]])
+    p = np.array([5.0, 30.0])                                   # above the edge y = 10
+    v = np.tile([0.0, 7.0], (4, 1))                             # translating towards p
+    assert closing_speed(p, sq, v) == pytest.approx(7.0)
+    assert closing_speed(p, sq, -v) == pytest.approx(-7.0)
+    assert closing_speed(p, sq, np.tile([3.0, 0.0], (4, 1))) == pytest.approx(0.0)   # sliding past
+    # a corner nearest: its own velocity, projected on the direction to p
+    q = np.array([20.0, 20.0])
+    w = np.zeros((4, 2)); w[2] = [4.0, 4.0]
+    assert closing_speed(q, sq, w) == pytest.approx(4.0 * np.sqrt(2.0))
+    # vertices moving differently: the nearest point's velocity interpolated at s̄ = 0.5 of its edge
+    rot = np.array([[0.0, -1.0], [1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]])   # per-vertex velocities
+    assert closing_speed(p, sq, rot) == pytest.approx(0.5 * rot[2, 1] + 0.5 * rot[3, 1])
+    assert closing_speed(np.array([5.0, 5.0]), sq, v) == np.inf      # inside

@@ -35,11 +35,12 @@ Acceleration level (5.18): with f = A q̇ − b, the Grönwall form ``ḟ + δ f
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["EdgeRow", "edge_row", "gronwall_row", "inside_convex", "occlusion_rows", "polygon_distance",
+__all__ = ["EdgeRow", "closing_speed", "edge_row", "gronwall_row", "inside_convex", "occlusion_rows", "polygon_distance",
            "segment_crosses_polygon"]
 
 
@@ -196,6 +197,29 @@ def polygon_distance(p: np.ndarray, poly: np.ndarray) -> float:
     dd = np.einsum("ij,ij->i", d, d)
     s = np.clip(np.einsum("ij,ij->i", np.asarray(p, float) - a, d) / np.where(dd > 0, dd, 1.0), 0.0, 1.0)
     return float(np.min(np.linalg.norm(a + s[:, None] * d - p, axis=1)))
+
+
+def closing_speed(p: np.ndarray, poly: np.ndarray, vel: np.ndarray) -> float:
+    """How fast [px/s] the convex polygon ``poly`` (m, 2), its vertices moving at ``vel``
+    (m, 2) [px/s], closes in on the still point p: the rate of decrease of |p − p_s̄| at
+    its nearest point p_s̄ = p_a + s̄ (p_b − p_a) (5.7), whose velocity is
+    (1 − s̄) ṗ_a + s̄ ṗ_b, projected on the unit vector from p_s̄ to p (negative: moving
+    away; +inf with p inside)."""
+    poly, vel = np.asarray(poly, float), np.asarray(vel, float)
+    p = np.asarray(p, float)
+    if len(poly) >= 3 and inside_convex(p, poly):
+        return math.inf
+    a, d = poly, np.roll(poly, -1, axis=0) - poly
+    dd = np.einsum("ij,ij->i", d, d)
+    s = np.clip(np.einsum("ij,ij->i", p - a, d) / np.where(dd > 0, dd, 1.0), 0.0, 1.0)
+    near = a + s[:, None] * d
+    i = int(np.argmin(np.linalg.norm(near - p, axis=1)))
+    r = p - near[i]
+    n = float(np.linalg.norm(r))
+    if n < 1e-12:
+        return math.inf
+    v = (1.0 - s[i]) * vel[i] + s[i] * np.roll(vel, -1, axis=0)[i]
+    return float(v @ r / n)
 
 
 def segment_crosses_polygon(p0: np.ndarray, p1: np.ndarray, poly: np.ndarray) -> bool:

@@ -45,7 +45,7 @@ import numpy as np
 from .camera import PinholeCamera
 from .features import (camera_jacobian, clip_polygon, convex_hull, own_image_velocity, polygon_features,
                        tool_point_features, world_point_features)
-from .occlusion import EdgeRow, occlusion_rows, polygon_distance, segment_crosses_polygon
+from .occlusion import EdgeRow, closing_speed, occlusion_rows, polygon_distance, segment_crosses_polygon
 from .servo_fsm import STATE_TASKS, FsmInputs, FsmParams
 
 __all__ = ["ServoGains", "ServoInputs", "ServoOutput", "VisualServo"]
@@ -229,6 +229,11 @@ class VisualServo:
                 G.append(Pm[k]); h.append(g.k_fov * (hi[k] - pt[k])); kinds.append("fov")
         occ_rows: list[EdgeRow] = []
         occ_dist = math.inf
+        closing = -math.inf
+        # the occluder's own image velocity (its silhouette's corners, camera still): ṗ_i = −L_v,i R_cᵀ V_i
+        own = None
+        if x.occluder_velocity is not None and occ_in_view:
+            own = own_image_velocity(cam, x.R_c, x.o_c, x.occluder[ho], np.asarray(x.occluder_velocity, float)[ho])
         if occ_in_view:
             z_occ = float(Zo[front].min())
             z_t = float((x.p_tool - x.o_c) @ x.R_c[:, 2])
@@ -237,6 +242,8 @@ class VisualServo:
                 if not behind:
                     continue
                 occ_dist = min(occ_dist, polygon_distance(pt, poly))
+                if own is not None:
+                    closing = max(closing, closing_speed(pt, poly, own))
                 if rows_on:
                     occ_rows += occlusion_rows(pt, Pm, poly, Ppoly, x.qd, g.t_b, g.noise, g.rate_noise)
         for r in occ_rows:
@@ -297,13 +304,11 @@ class VisualServo:
         clear = not occ_in_view or not segment_crosses_polygon(p_t, c_g, poly)
         # the occluder's own image speed (its silhouette's fastest corner, camera still):
         # ṗ_i = −L_v,i R_cᵀ V_i
-        v_own = 0.0
-        if x.occluder_velocity is not None and occ_in_view:
-            own = own_image_velocity(cam, x.R_c, x.o_c, x.occluder[ho], np.asarray(x.occluder_velocity, float)[ho])
-            v_own = float(np.linalg.norm(own, axis=1).max())
+        v_own = 0.0 if own is None else float(np.linalg.norm(own, axis=1).max())
         fin = FsmInputs(e_t=float(np.linalg.norm(e_t)), e_g_com=float(np.linalg.norm(e_g)), a_g=float(a_g),
                         a_o=float(a_o), fov_active=fov_active, occlusion_active=occ_active, path_clear=clear,
-                        occluder_distance=occ_dist, exit_distance=g.noise + g.t_b * (g.rate_noise + v_own))
+                        occluder_distance=occ_dist, exit_distance=g.noise + g.t_b * (g.rate_noise + v_own),
+                        occluder_closing=closing, closing_bound=g.rate_noise)
         return ServoOutput(qd=np.asarray(sol, float), status=status, p_t=p_t, p_g=c_g, a_g=float(a_g), p_o=c_o,
                            a_o=float(a_o), occluder_poly=poly, occlusion_active=occ_active, fov_active=fov_active,
                            path_clear=clear, min_occlusion_value=min_occ, fsm_inputs=fin, binding=bound)

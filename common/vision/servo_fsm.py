@@ -90,6 +90,12 @@ class FsmInputs:
     #: not left inside it: a hysteresis between (5.37)'s entry (a row binds) and (5.39)'s
     #: exit derived from the bounds, not tuned (0: no such check)
     exit_distance: float = 0.0
+    #: the occluder's own image speed [px/s] towards p_t or p_g,com (those it is in front
+    #: of; the faster), from its measured motion (:func:`~.occlusion.closing_speed`), and
+    #: the robust rows' rate bound ρ_v it is held to: S_O is not left while the occluder
+    #: closes in faster than the rows' (5.19) unmodelled-rate bound covers (−inf, inf: no check)
+    occluder_closing: float = float("-inf")
+    closing_bound: float = float("inf")
 
 
 @dataclass
@@ -128,7 +134,7 @@ class ServoFsm:
         """(5.39): a straight path p_t → p_g, a_o < a_o,thr, no occlusion row binding, the
         points beyond the band ``exit_distance``."""
         return (x.path_clear and x.a_o < self.params.a_o_thr and not x.occlusion_active
-                and x.occluder_distance >= x.exit_distance)
+                and x.occluder_distance >= x.exit_distance and x.occluder_closing <= x.closing_bound)
 
     def exit_target(self, x: FsmInputs) -> str:
         """The state S_O leaves to, by the goal's area (5.39)."""
