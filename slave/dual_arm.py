@@ -272,6 +272,10 @@ class DualArmSlave(SlaveStation):
         self._occ_vel = np.zeros((8, 3))
         self.trackers = None
         self.worker = None
+        from teleop.common.vision.track import AlphaBeta
+
+        #: render mode: the occluder's velocity, filtered from its PnP poses (track module)
+        self._occ_filter = AlphaBeta()
         if self.mode == "render":
             from teleop.common.vision.pnp import GOAL_HUE, OCCLUDER_HUE, BoxTracker
 
@@ -459,7 +463,16 @@ class DualArmSlave(SlaveStation):
         self._p_o_ref = self._o_ref(k)
         # render mode: none (the poses' frame-to-frame change is mostly their PnP error,
         # which ρ_v holds already as ε/T; fed to S_O's exit it kept S_O from ending)
-        occ_vel = self._occluder_velocity(t, occ_v) if self.trackers is None else None
+        # the occluder's own velocity, for S_O's exit (5.39) only: geometric mode, from its
+        # successive poses; render mode, the alpha-beta filter of its PnP poses (raw frame
+        # differences are mostly PnP error: fed to the exit they kept S_O from ending), none
+        # while the occluder is out of view (no fix for 2.5 frame periods)
+        if self.trackers is None:
+            occ_vel = self._occluder_velocity(t, occ_v)
+        elif self._occ_filter.x is not None and t - self._occ_filter.t <= 2.5 * FRAME_PERIOD:
+            occ_vel = np.repeat(self._occ_filter.v[None], len(occ_v), axis=0)
+        else:
+            occ_vel = None
         noise = None
         if self.noise > 0 and self.trackers is None:
             noise = self.rng.uniform(-self.noise, self.noise, (1 + 8 + 8, 2))
@@ -544,8 +557,15 @@ class DualArmSlave(SlaveStation):
             self._new_measurement(m.t, (m.goal, m.occluder), (m.goal_seen, m.occluder_seen))
 
     def _new_measurement(self, t: float, boxes: tuple[np.ndarray, np.ndarray], seen: tuple[bool, bool]) -> None:
-        """Takes a frame's measurement (render mode)."""
+        """Takes a frame's measurement (render mode), and filters the occluder's velocity."""
         self._boxes, self._seen = boxes, seen
+        # the occluder's velocity estimate (its centre's fixes, alpha-beta filter, track module)
+        if seen[1]:
+            f = self._occ_filter
+            if f.x is None or t - f.t > 2.5 * FRAME_PERIOD:
+                f.reset(t, boxes[1].mean(axis=0))       # a new track: the occluder (re-)entered the view
+            else:
+                f.update(t, boxes[1].mean(axis=0))
 
     def _occluder_velocity(self, t: float, occ_v: np.ndarray) -> np.ndarray:
         """The occluder's own velocity (per vertex, world [m/s]) from its two latest pose

@@ -148,7 +148,7 @@ def test_moving_occluder_in_render_mode_with_the_derived_robust_bounds():
     + detector_error / T, ρ_p = feature_noise + detector_error + rate_noise · age) and it never hides the tool."""
     script = NOMINAL.replace(SCEN, "deploy/scenarios/sec5_5_moving_occluder.toml").replace(
         'print(json.dumps({', 'print(json.dumps({"rate": [float(vis["rate_bound"].min()), float(vis["rate_bound"].max())], '
-        '"so_entries": sum(1 for tr in v["transitions"] if tr[2] == "S_O"), '
+        '"so_entries": sum(1 for tr in v["transitions"] if tr[2] == "S_O"), "transitions": v["transitions"], '
         '"noise": [float(vis["noise_bound"].min()), float(vis["noise_bound"].max())], ')
     assert "rate_noise" not in script and "moving_occluder" in script
     r = _run(script)
@@ -159,9 +159,13 @@ def test_moving_occluder_in_render_mode_with_the_derived_robust_bounds():
     assert r["not_ok"] == 0                    # the clearance rows on, from the estimate
     assert r["states"][:3] == ["S_S", "S_A", "S_O"] and r["states"][-1] == "S_C" and r["reached"]
     # S_O is left only when the next state's own rows would not bind (DualArmSlave._exit_probe),
-    # and S_A then regulates to the view S_O left (DualArmSlave._retake): 2 S_O entries (11
-    # without the first, 4 without the second and the image operator; the thesis shows one)
-    assert 1 <= r["so_entries"] <= 2, r["so_entries"]
+    # not while the occluder, its velocity filtered from the PnP poses (track.AlphaBeta), closes
+    # in faster than ρ_v, and S_A then regulates to the view S_O left (DualArmSlave._retake):
+    # one S_O episode, through the slide (3.2-5.2 s), as the thesis shows (11 entries without
+    # the first check, 4 without the other two and the image operator)
+    assert r["so_entries"] == 1, r["transitions"]
+    exits = [tr[0] for tr in r["transitions"] if tr[1] == "S_O"]
+    assert exits and exits[0] > 5.2, r["transitions"]
 
 
 def test_detector_error_is_validated():
