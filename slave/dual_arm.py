@@ -111,6 +111,8 @@ VISION_FIELDS: dict[str, str] = {
     "rate_bound": "number",
     "noise_bound": "number",
 }
+#: the points along a segment the simulated operator checks against the occluder's footprint
+_SAMPLES = np.linspace(0.0, 1.0, 25)[:, None]
 #: the render mode's camera period [s] (20 Hz: every 12.5 ticks at 250 Hz, on this clock)
 FRAME_PERIOD = 0.05
 
@@ -403,8 +405,7 @@ class DualArmSlave(SlaveStation):
         top = float(occ[:, 2].max()) + margin
 
         def crosses(a: np.ndarray, b: np.ndarray) -> bool:
-            s = np.linspace(0.0, 1.0, 25)[:, None]
-            seg = a[None, :2] + s * (b[:2] - a[:2])[None, :]
+            seg = a[None, :2] + _SAMPLES * (b[:2] - a[:2])[None, :]
             return bool(np.any(np.all((seg > lo) & (seg < hi), axis=1)))
 
         if tool[2] >= top or not crosses(tool, goal):

@@ -230,9 +230,11 @@ class VisualServo:
         occ_rows: list[EdgeRow] = []
         occ_dist = math.inf
         closing = -math.inf
+        # S_O's exit terms (only its exit (5.39) reads them: computed in S_O alone)
+        exit_terms = state == "S_O"
         # the occluder's own image velocity (its silhouette's corners, camera still): ṗ_i = −L_v,i R_cᵀ V_i
         own = None
-        if x.occluder_velocity is not None and occ_in_view:
+        if exit_terms and x.occluder_velocity is not None and occ_in_view:
             own = own_image_velocity(cam, x.R_c, x.o_c, x.occluder[ho], np.asarray(x.occluder_velocity, float)[ho])
         if occ_in_view:
             z_occ = float(Zo[front].min())
@@ -241,7 +243,8 @@ class VisualServo:
             for pt, Pm, behind in ((p_t, P_t, z_occ < z_t), (c_g, Pc_g, z_occ < float(Zg.mean()))):
                 if not behind:
                     continue
-                occ_dist = min(occ_dist, polygon_distance(pt, poly))
+                if exit_terms:
+                    occ_dist = min(occ_dist, polygon_distance(pt, poly))
                 if own is not None:
                     closing = max(closing, closing_speed(pt, poly, own))
                 if rows_on:
