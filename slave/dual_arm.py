@@ -462,8 +462,6 @@ class DualArmSlave(SlaveStation):
             self.v_m_c = self._image_operator(float(np.linalg.norm(self.v_m_c)), k, goal_v)
         v_tele = k["R_c"] @ self.v_m_c
         self._p_o_ref = self._o_ref(k)
-        # render mode: none (the poses' frame-to-frame change is mostly their PnP error,
-        # which ρ_v holds already as ε/T; fed to S_O's exit it kept S_O from ending)
         # the occluder's own velocity, for S_O's exit (5.39) only: geometric mode, from its
         # successive poses; render mode, the alpha-beta filter of its PnP poses (raw frame
         # differences are mostly PnP error: fed to the exit they kept S_O from ending), none
@@ -504,9 +502,10 @@ class DualArmSlave(SlaveStation):
         references. Sec. 5.4.4: S_O puts the system "in a configuration that makes the
         reactivation of the constraint unlikely"; S_A regulating back to S_S's references
         (Sec. 5.4.2, written for its start after S_S) undoes the camera's evasive motion
-        and brings the occluder back over the tool (geometric moving occluder: 6 S_O
-        entries with S_S's references, 2 with these). The roll φ keeps q0's reference
-        (re-taking it too gave configuration A a second S_O and no S_C)."""
+        and brings the occluder back over the tool (geometric moving occluder, its old
+        open-loop operator: 6 S_O entries with S_S's references, 2 with these; the nominal
+        reach and A, B, C keep their state sequences and goal times). The roll φ keeps
+        q0's reference (re-taking it too gave configuration A a second S_O and no S_C)."""
         if prev == "S_O":
             self._sa_ref = (out.p_t.copy(), out.p_g.copy(), self._sa_ref[2])
 

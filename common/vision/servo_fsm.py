@@ -12,7 +12,9 @@ States: ``S_S`` setup (5.31), ``S_A`` approach (5.33), ``S_C`` conclusion (5.35)
   state's QP on those ticks: none of its rows may bind, ``DualArmSlave._exit_probe``),
   and none would bind again at once (the tool point
   and the goal centroid beyond the band ``exit_distance`` of :class:`FsmInputs` around
-  the occluder's silhouette); all for ``exit_dwell`` s, see :class:`FsmParams`,
+  the occluder's silhouette, and the occluder, by its measured motion, not closing in on
+  them faster than the rows' rate bound ρ_v: ``occluder_closing``); all for ``exit_dwell``
+  s, see :class:`FsmParams`,
   and a_g < a_g,thr (→ S_A) or >= (→ S_C) (the
   printed (5.39) is cut after its S_A branch; the S_C branch is its complement in a_g,
   as the text before it says "depending on the goal area").
