@@ -515,10 +515,26 @@ class DualArmSlave(SlaveStation):
         switch to (S_A's (5.33) or S_C's (5.35), the same tick's inputs). S_O's own QP moves the
         camera so as to push the occluder away, so its rows being slack says nothing of the
         next state's: leaving while that one's row binds is re-entering S_O at once (render-mode
-        moving occluder: 11 S_O entries, 4 with this check). One extra QP on those ticks only."""
+        moving occluder: 11 S_O entries, 4 with this check). The check is made on this tick's
+        inputs and on those predicted one ``exit_dwell`` ahead under that controller. Two
+        extra QPs on those ticks only."""
         if self.fsm.state != "S_O" or not self.fsm.exit_ready(fin):
             return fin
-        if self.servo.step(self.fsm.exit_target(fin), x).occlusion_active:
+        nxt = self.fsm.exit_target(fin)
+        o2 = self.servo.step(nxt, x)
+        if o2.occlusion_active:
+            return replace(fin, occlusion_active=True)
+        # ... and one dwell ahead: the joints moved by that controller's q̇ for exit_dwell H,
+        # the occluder by its measured velocity; a row binding there would end the next
+        # state within the time S_O's exit was asked to hold (geometric moving occluder: a
+        # second S_O at 5.91 s, as the tool passed the occluder, without it)
+        H = self.fsm.params.exit_dwell
+        q2 = x.q + H * o2.qd
+        k2 = self.scene.kinematics(q2, o2.qd)
+        occ2 = x.occluder if x.occluder_velocity is None else x.occluder + H * np.asarray(x.occluder_velocity)
+        x2 = replace(x, R_c=k2["R_c"], o_c=k2["o_c"], J_c=k2["J_c"], p_tool=k2["p_tool"], J_tool=k2["J_tool"],
+                     q=q2, qd=o2.qd, occluder=occ2, v_tele=k2["R_c"] @ self.v_m_c)
+        if self.servo.step(nxt, x2).occlusion_active:
             return replace(fin, occlusion_active=True)
         return fin
 

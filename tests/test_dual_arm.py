@@ -73,12 +73,13 @@ def test_moving_occluder_is_pushed_away_from_the_tool():
     assert on["states_visited"][:3] == ["S_S", "S_A", "S_O"]
     # ... and the reach resumes as in the nominal run
     assert on["states_visited"][-1] == "S_C" and on["goal_reached"]
-    # one S_O episode while the occluder slides (3.2-5.2 s): S_O is not left while it closes
-    # in on the tool faster than the rows' rate bound ρ_v (FsmInputs.occluder_closing), and S_A
-    # regulates to the view S_O left (DualArmSlave._retake); one more when the operator drives
-    # the tool past it (6 entries with neither)
+    # one S_O episode, through the slide (3.2-5.2 s), as the thesis shows: S_O is not left
+    # while the occluder closes in on the tool faster than the rows' rate bound ρ_v
+    # (FsmInputs.occluder_closing), nor where the next state's rows would bind one exit dwell
+    # ahead (DualArmSlave._exit_probe), and S_A regulates to the view S_O left
+    # (DualArmSlave._retake) (6 entries with none of the three)
     entries = [tr for tr in on["transitions"] if tr[2] == "S_O"]
-    assert 1 <= len(entries) <= 2, on["transitions"]
+    assert len(entries) == 1, on["transitions"]
     first_exit = next(tr[0] for tr in on["transitions"] if tr[1] == "S_O")
     assert entries[0][0] < 3.6 and first_exit > 5.2, on["transitions"]
 

@@ -95,7 +95,7 @@ def test_nominal_reach_in_render_mode_is_occlusion_free():
     r = _run(NOMINAL)
     assert r["gl"] == "egl"
     assert r["occluded"] == 0 and r["fov"] == 0
-    assert r["states"][:3] == ["S_S", "S_A", "S_O"] and r["states"][-1] == "S_C" and r["reached"]
+    assert r["states"] == ["S_S", "S_A", "S_O", "S_A", "S_C"] and r["reached"]
     # 20 Hz: one frame per 50 ms, the controller between frames on a measurement <= 52 ms old
     assert abs(r["frames"] - r["t_end"] / 0.05) <= 1
     # (logged after the tick: the frame is one period, 4 ms, old at its own record)
@@ -158,8 +158,8 @@ def test_moving_occluder_in_render_mode_with_the_derived_robust_bounds():
     assert r["occluded"] == 0 and r["fov"] == 0
     assert r["not_ok"] == 0                    # the clearance rows on, from the estimate
     assert r["states"][:3] == ["S_S", "S_A", "S_O"] and r["states"][-1] == "S_C" and r["reached"]
-    # S_O is left only when the next state's own rows would not bind (DualArmSlave._exit_probe),
-    # not while the occluder, its velocity filtered from the PnP poses (track.AlphaBeta), closes
+    # S_O is left only when the next state's own rows would not bind, now and one exit dwell
+    # ahead (DualArmSlave._exit_probe), not while the occluder, its velocity filtered from the PnP poses (track.AlphaBeta), closes
     # in faster than ρ_v, and S_A then regulates to the view S_O left (DualArmSlave._retake):
     # one S_O episode, through the slide (3.2-5.2 s), as the thesis shows (11 entries without
     # the first check, 4 without the other two and the image operator)
