@@ -486,7 +486,7 @@ class DualArmSlave(SlaveStation):
         out = self.servo.step(self.fsm.state, x)
         self._last = out
         prev = self.fsm.state
-        self.fsm.step(t, self._exit_probe(out.fsm_inputs, x))
+        self.fsm.step(t, self._exit_probe(t, out.fsm_inputs, x))
         if self.fsm.state != prev:
             self._retake(prev, out)
         c1 = time.perf_counter()
@@ -509,22 +509,25 @@ class DualArmSlave(SlaveStation):
         if prev == "S_O":
             self._sa_ref = (out.p_t.copy(), out.p_g.copy(), self._sa_ref[2])
 
-    def _exit_probe(self, fin: Any, x: Any) -> Any:
+    def _exit_probe(self, t: float, fin: Any, x: Any) -> Any:
         """S_O's exit (5.39) asks that no occlusion constraint be active: in S_O, once the rest of
         (5.39) holds, the rows are also checked under the controller of the state it would
         switch to (S_A's (5.33) or S_C's (5.35), the same tick's inputs). S_O's own QP moves the
         camera so as to push the occluder away, so its rows being slack says nothing of the
         next state's: leaving while that one's row binds is re-entering S_O at once (render-mode
         moving occluder: 11 S_O entries, 4 with this check). The check is made on this tick's
-        inputs and on those predicted one ``exit_dwell`` ahead under that controller. Two
-        extra QPs on those ticks only."""
+        inputs (one extra QP on those ticks) and, on the tick S_O would leave (the dwell
+        complete), on those predicted one ``exit_dwell`` ahead under that controller (one
+        more; binding there restarts the dwell)."""
         if self.fsm.state != "S_O" or not self.fsm.exit_ready(fin):
             return fin
         nxt = self.fsm.exit_target(fin)
         o2 = self.servo.step(nxt, x)
         if o2.occlusion_active:
             return replace(fin, occlusion_active=True)
-        # ... and one dwell ahead: the joints moved by that controller's q̇ for exit_dwell H,
+        if not self.fsm.dwell_complete(t):
+            return fin
+        # ... and, leaving now, one dwell ahead: the joints moved by that controller's q̇ for exit_dwell H,
         # the occluder by its measured velocity; a row binding there would end the next
         # state within the time S_O's exit was asked to hold (geometric moving occluder: a
         # second S_O at 5.91 s, as the tool passed the occluder, without it)

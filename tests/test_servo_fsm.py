@@ -143,3 +143,15 @@ def test_closing_speed_of_a_moving_polygon():
     rot = np.array([[0.0, -1.0], [1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]])   # per-vertex velocities
     assert closing_speed(p, sq, rot) == pytest.approx(0.5 * rot[2, 1] + 0.5 * rot[3, 1])
     assert closing_speed(np.array([5.0, 5.0]), sq, v) == np.inf      # inside
+
+
+def test_dwell_complete_says_when_s_o_would_leave():
+    """``dwell_complete(t)``: (5.39) holding at t would end S_O now (the dwell since it began holding)."""
+    fsm = ServoFsm(FsmParams(exit_dwell=0.2), state="S_A")
+    assert not fsm.dwell_complete(0.0)                           # not in S_O
+    fsm.step(0.0, _x(occlusion_active=True))
+    assert not fsm.dwell_complete(0.1)                           # would only start the dwell
+    fsm.step(0.1, _x())                                          # holding since 0.1
+    assert not fsm.dwell_complete(0.25) and fsm.dwell_complete(0.3)
+    assert fsm.step(0.3, _x()) == "S_A"
+    assert ServoFsm(FsmParams(exit_dwell=0.0), state="S_O").dwell_complete(5.0)

@@ -139,6 +139,11 @@ class ServoFsm:
         return (x.path_clear and x.a_o < self.params.a_o_thr and not x.occlusion_active
                 and x.occluder_distance >= x.exit_distance and x.occluder_closing <= x.closing_bound)
 
+    def dwell_complete(self, t: float) -> bool:
+        """In S_O: whether (5.39) holding at ``t`` completes ``exit_dwell`` (the machine would leave now)."""
+        t0 = t if self._clear_since is None else self._clear_since
+        return self.state == "S_O" and t - t0 >= self.params.exit_dwell - 1e-9
+
     def exit_target(self, x: FsmInputs) -> str:
         """The state S_O leaves to, by the goal's area (5.39)."""
         return "S_A" if x.a_g < self.params.a_g_thr else "S_C"
