@@ -111,6 +111,8 @@ VISION_FIELDS: dict[str, str] = {
     "rate_bound": "number",
     "noise_bound": "number",
 }
+#: the points along a segment the simulated operator checks against the occluder's footprint
+_SAMPLES = np.linspace(0.0, 1.0, 25)[:, None]
 #: the render mode's camera period [s] (20 Hz: every 12.5 ticks at 250 Hz, on this clock)
 FRAME_PERIOD = 0.05
 
@@ -248,6 +250,10 @@ class DualArmSlave(SlaveStation):
         P = (k["p_tool"] - k["o_c"]) @ k["R_c"]
         self.p_t_ref, self.p_g_ref = quadrant_references(self.cam.project(P)[0], w, h)
         self.tool0 = k["p_tool"].copy()
+        #: the references S_A and S_C regulate to: the tool point's and the goal centroid's
+        #: (Fig. 5.5, S_S's; from S_O's exit on, the view S_O left, :meth:`_retake`) and the
+        #: orientation the roll φ is measured from (q0's)
+        self._sa_ref = (self.p_t_ref, self.p_g_ref, self.R0)
         self.qd = np.zeros(14)
         self.t = 0.0
         self.v_m_c = np.zeros(3)
@@ -268,6 +274,10 @@ class DualArmSlave(SlaveStation):
         self._occ_vel = np.zeros((8, 3))
         self.trackers = None
         self.worker = None
+        from teleop.common.vision.track import AlphaBeta
+
+        #: render mode: the occluder's velocity, filtered from its PnP poses (track module)
+        self._occ_filter = AlphaBeta()
         if self.mode == "render":
             from teleop.common.vision.pnp import GOAL_HUE, OCCLUDER_HUE, BoxTracker
 
@@ -395,8 +405,7 @@ class DualArmSlave(SlaveStation):
         top = float(occ[:, 2].max()) + margin
 
         def crosses(a: np.ndarray, b: np.ndarray) -> bool:
-            s = np.linspace(0.0, 1.0, 25)[:, None]
-            seg = a[None, :2] + s * (b[:2] - a[:2])[None, :]
+            seg = a[None, :2] + _SAMPLES * (b[:2] - a[:2])[None, :]
             return bool(np.any(np.all((seg > lo) & (seg < hi), axis=1)))
 
         if tool[2] >= top or not crosses(tool, goal):
@@ -453,23 +462,33 @@ class DualArmSlave(SlaveStation):
             self.v_m_c = self._image_operator(float(np.linalg.norm(self.v_m_c)), k, goal_v)
         v_tele = k["R_c"] @ self.v_m_c
         self._p_o_ref = self._o_ref(k)
-        # render mode: none (the poses' frame-to-frame change is mostly their PnP error,
-        # which ρ_v holds already as ε/T; fed to S_O's exit it kept S_O from ending)
-        occ_vel = self._occluder_velocity(t, occ_v) if self.trackers is None else None
+        # the occluder's own velocity, for S_O's exit (5.39) only: geometric mode, from its
+        # successive poses; render mode, the alpha-beta filter of its PnP poses (raw frame
+        # differences are mostly PnP error: fed to the exit they kept S_O from ending), none
+        # while the occluder is out of view (no fix for 2.5 frame periods)
+        if self.trackers is None:
+            occ_vel = self._occluder_velocity(t, occ_v)
+        elif self._occ_filter.x is not None and t - self._occ_filter.t <= 2.5 * FRAME_PERIOD:
+            occ_vel = np.repeat(self._occ_filter.v[None], len(occ_v), axis=0)
+        else:
+            occ_vel = None
         noise = None
         if self.noise > 0 and self.trackers is None:
             noise = self.rng.uniform(-self.noise, self.noise, (1 + 8 + 8, 2))
         x = ServoInputs(R_c=k["R_c"], o_c=k["o_c"], J_c=k["J_c"], p_tool=k["p_tool"], J_tool=k["J_tool"],
                         goal=goal_v, occluder=occ_v,
                         q=self.scene.q_ref, qd=self.qd, q_lower=self.scene.lower, q_upper=self.scene.upper,
-                        q0=self.q0, v_tele=v_tele, R0_c=self.R0, p_t_ref=self.p_t_ref, p_g_ref=self.p_g_ref,
+                        q0=self.q0, v_tele=v_tele, R0_c=self._sa_ref[2], p_t_ref=self._sa_ref[0], p_g_ref=self._sa_ref[1],
                         p_o_ref=self._p_o_ref, noise_px=noise,
                         occluder_velocity=occ_vel)
         if self.trackers is not None:
             self._robust_bounds(t, k, occ_v)
         out = self.servo.step(self.fsm.state, x)
         self._last = out
-        self.fsm.step(t, self._exit_probe(out.fsm_inputs, x))
+        prev = self.fsm.state
+        self.fsm.step(t, self._exit_probe(t, out.fsm_inputs, x))
+        if self.fsm.state != prev:
+            self._retake(prev, out)
         c1 = time.perf_counter()
         self.qd = out.qd
         self.scene.step(out.qd)
@@ -477,16 +496,48 @@ class DualArmSlave(SlaveStation):
         self._measure()
         self._timing = {"t": t, "control": c1 - c0, "plant": time.perf_counter() - c1}
 
-    def _exit_probe(self, fin: Any, x: Any) -> Any:
+    def _retake(self, prev: str, out: Any) -> None:
+        """On S_O's exit (5.39): S_A and S_C regulate the tool point and the goal centroid
+        to where S_O left them (the features measured at the exit tick), not back to S_S's
+        references. Sec. 5.4.4: S_O puts the system "in a configuration that makes the
+        reactivation of the constraint unlikely"; S_A regulating back to S_S's references
+        (Sec. 5.4.2, written for its start after S_S) undoes the camera's evasive motion
+        and brings the occluder back over the tool (geometric moving occluder, its old
+        open-loop operator: 6 S_O entries with S_S's references, 2 with these; the nominal
+        reach and A, B, C keep their state sequences and goal times). The roll φ keeps
+        q0's reference (re-taking it too gave configuration A a second S_O and no S_C)."""
+        if prev == "S_O":
+            self._sa_ref = (out.p_t.copy(), out.p_g.copy(), self._sa_ref[2])
+
+    def _exit_probe(self, t: float, fin: Any, x: Any) -> Any:
         """S_O's exit (5.39) asks that no occlusion constraint be active: in S_O, once the rest of
         (5.39) holds, the rows are also checked under the controller of the state it would
         switch to (S_A's (5.33) or S_C's (5.35), the same tick's inputs). S_O's own QP moves the
         camera so as to push the occluder away, so its rows being slack says nothing of the
         next state's: leaving while that one's row binds is re-entering S_O at once (render-mode
-        moving occluder: 11 S_O entries, 4 with this check). One extra QP on those ticks only."""
+        moving occluder: 11 S_O entries, 4 with this check). The check is made on this tick's
+        inputs (one extra QP on those ticks) and, on the tick S_O would leave (the dwell
+        complete), on those predicted one ``exit_dwell`` ahead under that controller (one
+        more; binding there restarts the dwell)."""
         if self.fsm.state != "S_O" or not self.fsm.exit_ready(fin):
             return fin
-        if self.servo.step(self.fsm.exit_target(fin), x).occlusion_active:
+        nxt = self.fsm.exit_target(fin)
+        o2 = self.servo.step(nxt, x)
+        if o2.occlusion_active:
+            return replace(fin, occlusion_active=True)
+        if not self.fsm.dwell_complete(t):
+            return fin
+        # ... and, leaving now, one dwell ahead: the joints moved by that controller's q̇ for exit_dwell H,
+        # the occluder by its measured velocity; a row binding there would end the next
+        # state within the time S_O's exit was asked to hold (geometric moving occluder: a
+        # second S_O at 5.91 s, as the tool passed the occluder, without it)
+        H = self.fsm.params.exit_dwell
+        q2 = x.q + H * o2.qd
+        k2 = self.scene.kinematics(q2, o2.qd)
+        occ2 = x.occluder if x.occluder_velocity is None else x.occluder + H * np.asarray(x.occluder_velocity)
+        x2 = replace(x, R_c=k2["R_c"], o_c=k2["o_c"], J_c=k2["J_c"], p_tool=k2["p_tool"], J_tool=k2["J_tool"],
+                     q=q2, qd=o2.qd, occluder=occ2, v_tele=k2["R_c"] @ self.v_m_c)
+        if self.servo.step(nxt, x2).occlusion_active:
             return replace(fin, occlusion_active=True)
         return fin
 
@@ -525,8 +576,15 @@ class DualArmSlave(SlaveStation):
             self._new_measurement(m.t, (m.goal, m.occluder), (m.goal_seen, m.occluder_seen))
 
     def _new_measurement(self, t: float, boxes: tuple[np.ndarray, np.ndarray], seen: tuple[bool, bool]) -> None:
-        """Takes a frame's measurement (render mode)."""
+        """Takes a frame's measurement (render mode), and filters the occluder's velocity."""
         self._boxes, self._seen = boxes, seen
+        # the occluder's velocity estimate (its centre's fixes, alpha-beta filter, track module)
+        if seen[1]:
+            f = self._occ_filter
+            if f.x is None or t - f.t > 2.5 * FRAME_PERIOD:
+                f.reset(t, boxes[1].mean(axis=0))       # a new track: the occluder (re-)entered the view
+            else:
+                f.update(t, boxes[1].mean(axis=0))
 
     def _occluder_velocity(self, t: float, occ_v: np.ndarray) -> np.ndarray:
         """The occluder's own velocity (per vertex, world [m/s]) from its two latest pose
@@ -609,7 +667,7 @@ class DualArmSlave(SlaveStation):
             "a_o": 0.0 if out is None else out.a_o,
             "occluder": np.zeros(16) if out is None else _pad8(out.occluder_poly),
             "occluder_n": 0 if out is None else len(out.occluder_poly),
-            "p_t_ref": self.p_t_ref, "p_g_ref": self.p_g_ref, "p_o_ref": self._p_o_ref,
+            "p_t_ref": self._sa_ref[0], "p_g_ref": self._sa_ref[1], "p_o_ref": self._p_o_ref,
             "occlusion_active": bool(out is not None and out.occlusion_active),
             "fov_active": bool(out is not None and out.fov_active),
             "hidden_tool": sc.hidden(k["o_c"], k["p_tool"]), "hidden_goal": sc.hidden(k["o_c"], goal_top),

@@ -12,7 +12,9 @@ States: ``S_S`` setup (5.31), ``S_A`` approach (5.33), ``S_C`` conclusion (5.35)
   state's QP on those ticks: none of its rows may bind, ``DualArmSlave._exit_probe``),
   and none would bind again at once (the tool point
   and the goal centroid beyond the band ``exit_distance`` of :class:`FsmInputs` around
-  the occluder's silhouette); all for ``exit_dwell`` s, see :class:`FsmParams`,
+  the occluder's silhouette, and the occluder, by its measured motion, not closing in on
+  them faster than the rows' rate bound ρ_v: ``occluder_closing``); all for ``exit_dwell``
+  s, see :class:`FsmParams`,
   and a_g < a_g,thr (→ S_A) or >= (→ S_C) (the
   printed (5.39) is cut after its S_A branch; the S_C branch is its complement in a_g,
   as the text before it says "depending on the goal area").
@@ -81,7 +83,8 @@ class FsmInputs:
     occlusion_active: bool    # an occlusion row binds
     path_clear: bool          # a straight image path p_t → p_g misses the occluder
     #: image distance [px] from p_t and p_g,com (those the occluder is in front of) to its
-    #: silhouette, the smaller; inf when none is
+    #: silhouette, the smaller; inf when none is (VisualServo fills it, and occluder_closing,
+    #: in S_O only: only its exit reads them)
     occluder_distance: float = float("inf")
     #: ρ_p + t_b (ρ_v + v_o) [px]: within it the robust row (5.19) of a point held still in
     #: the image (S_A's regulation) binds on the bounded error and the occluder's own
@@ -90,6 +93,12 @@ class FsmInputs:
     #: not left inside it: a hysteresis between (5.37)'s entry (a row binds) and (5.39)'s
     #: exit derived from the bounds, not tuned (0: no such check)
     exit_distance: float = 0.0
+    #: the occluder's own image speed [px/s] towards p_t or p_g,com (those it is in front
+    #: of; the faster), from its measured motion (:func:`~.occlusion.closing_speed`), and
+    #: the robust rows' rate bound ρ_v it is held to: S_O is not left while the occluder
+    #: closes in faster than the rows' (5.19) unmodelled-rate bound covers (−inf, inf: no check)
+    occluder_closing: float = float("-inf")
+    closing_bound: float = float("inf")
 
 
 @dataclass
@@ -128,7 +137,12 @@ class ServoFsm:
         """(5.39): a straight path p_t → p_g, a_o < a_o,thr, no occlusion row binding, the
         points beyond the band ``exit_distance``."""
         return (x.path_clear and x.a_o < self.params.a_o_thr and not x.occlusion_active
-                and x.occluder_distance >= x.exit_distance)
+                and x.occluder_distance >= x.exit_distance and x.occluder_closing <= x.closing_bound)
+
+    def dwell_complete(self, t: float) -> bool:
+        """In S_O: whether (5.39) holding at ``t`` completes ``exit_dwell`` (the machine would leave now)."""
+        t0 = t if self._clear_since is None else self._clear_since
+        return self.state == "S_O" and t - t0 >= self.params.exit_dwell - 1e-9
 
     def exit_target(self, x: FsmInputs) -> str:
         """The state S_O leaves to, by the goal's area (5.39)."""
