@@ -269,15 +269,18 @@ def _realtime_priority(node: StationNode) -> str:
         return "normal"
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(p))
-        log = node.recorder.log
-        tid = getattr(log, "writer_thread_id", None) if log is not None else None
-        if tid is not None:
-            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(max(1, p - 1)))
-        return f"SCHED_FIFO {p}"
     except (AttributeError, OSError, ValueError) as exc:
         _log.warning("%s: SCHED_FIFO %d not granted, normal scheduling (%s; set scenario.rt_priority = 0 "
                      "to not ask)", node.role, p, exc)
         return "normal"
+    log = node.recorder.log
+    tid = getattr(log, "writer_thread_id", None) if log is not None else None
+    if tid is not None:
+        try:
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(max(1, p - 1)))
+        except OSError as exc:
+            _log.warning("%s: the log's sender thread keeps normal scheduling (%s)", node.role, exc)
+    return f"SCHED_FIFO {p}"
 
 
 def _wait_polling(transport: Transport, node: StationNode, clock: Any, start: int, until: int) -> None:
