@@ -1,14 +1,16 @@
 """The MCAP log's writer process: chunks, compression and file I/O outside the station.
 
 ``McapLog(background="process")`` checks and encodes each message on the caller's
-thread and queues the bytes; its sender thread hands them, in batches, through a pipe
-to a child process (``python -m teleop.common.runtime.mcapsink``) that replays the same
-calls on an in-line :class:`~teleop.common.runtime.mcaplog.McapLog`. The file is the
-one an in-line log makes, byte for byte; what leaves the station's process is the work
-that held its interpreter lock: finishing a chunk (the message index, the CRC, the
-record framing around zstd), about 0.5 ms every chunk (measured with
-``benchmarks/bench_arm.py``: with this work in the process, most of the 1 kHz arm
-stations' deadline misses fall on chunk finishes; without it, almost none).
+thread and queues the bytes; the real-time loop (:meth:`McapLog.pump`) or a sender
+thread hands them, in batches, through a pipe to a child process (``python -m
+teleop.common.runtime.mcapsink``) that replays the same calls on an in-line
+:class:`~teleop.common.runtime.mcaplog.McapLog`. The file is the one an in-line log
+makes, byte for byte; what leaves the station's process is the work that held its
+interpreter lock: finishing a chunk (the message index, the CRC, the record framing
+around zstd), about 0.5 ms every chunk. Measured (``benchmarks/bench_arm.py
+--log-writers thread,process``, 1 kHz arm stations, native kernel, ``SCHED_FIFO``,
+quiet): deadline misses 0.21-0.28 % with a writer thread, 0.005-0.010 % with the
+writer process.
 
 Protocol (msgpack, self-delimiting, in both directions):
 
