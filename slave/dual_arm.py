@@ -31,7 +31,9 @@ optical axis: 90 = sideways, Fig. 5.11; 180 = upside down, Fig. 5.12), ``camera_
 ``camera`` {width, height, focal, noise, mode}, ``occlusion`` (bool, default true: the
 occlusion rows; false shows what they do), ``t_b`` [s], ``feature_noise`` ρ_p [px],
 ``rate_noise`` ρ_v [px/s] (5.19; the render mode adds its measurement model's terms, ``detector_error``
-ε [px], :meth:`DualArmSlave._robust_bounds`), ``clearance`` (bool, default true: the servo's
+ε [px], :meth:`DualArmSlave._robust_bounds`), ``rate_source`` ("bound", default | "estimate": the
+render mode's ρ_v,0 adds the occluder's filtered image speed beyond ``rate_gate`` σ_v (default 3),
+held with a ``rate_hold`` [s] decay (default 1; 0: none), :meth:`DualArmSlave._rate_excess`), ``clearance`` (bool, default true: the servo's
 clearance rows of the camera and the tool from the occluder, :mod:`~teleop.common.vision.servo`;
 in the render mode from the PnP estimate, grown by its error bound, :meth:`DualArmSlave._robust_bounds`), ``occluder_quadrant`` ("auto" | "tl" | "tr" | "bl" |
 "br": where S_O pushes the occluder's centroid; "auto", the default: the free quadrant on
@@ -141,7 +143,7 @@ def _pad8(poly: np.ndarray) -> np.ndarray:
 
 _KNOWN = {"camera_roll", "camera_base", "tool_base", "q0", "velocity_scale", "goal", "occluder", "camera", "occlusion", "t_b",
           "feature_noise", "rate_noise", "occluder_quadrant", "goal_radius", "solver", "operator",
-          "approach_slowdown", "clearance", "detector_error"}
+          "approach_slowdown", "clearance", "detector_error", "rate_source", "rate_gate", "rate_hold"}
 
 
 class DualArmSlave(SlaveStation):
@@ -231,6 +233,14 @@ class DualArmSlave(SlaveStation):
                                ("auto", "tl", "tr", "bl", "br"))
         #: render mode: the PnP estimate's image error bound ε [px] of the robust rows (_robust_bounds)
         self.detector_error = number(o.get("detector_error", 4.0), f"{key}.detector_error", lo=0.0)
+        #: render mode: ρ_v,0 from the hand-set bound alone ("bound") or plus the filtered
+        #: estimate's image speed beyond its noise ("estimate", _robust_bounds)
+        self.rate_source = choice(o.get("rate_source", "bound"), f"{key}.rate_source", ("bound", "estimate"))
+        #: the gate k: image speeds below k σ_v (the filter's velocity noise) read as no motion
+        self.rate_gate = number(o.get("rate_gate", 3.0), f"{key}.rate_gate", lo=0.0)
+        #: the time constant [s] the bound's estimate term decays with from its last peak (0: none)
+        self.rate_hold = number(o.get("rate_hold", 1.0), f"{key}.rate_hold", lo=0.0)
+        self._rate_held = (0.0, 0.0)
         self.goal_radius = number(o.get("goal_radius", 0.04), f"{key}.goal_radius", lo=0.0, lo_open=True)
         solver = o.get("solver", "piqp")
         self.operator = choice(o.get("operator", "script"), f"{key}.operator", ("script", "image"))
@@ -618,7 +628,9 @@ class DualArmSlave(SlaveStation):
 
         and the position error by ρ_p = ρ_p,0 + ε + ρ_v,0 · a(t) (the estimate's error,
         and the feature has moved by its velocity times the held measurement's age;
-        ρ_p,0 the scenario's ``feature_noise``, the pixel noise). The scenario's ``detector_error`` ε [px] (default 4) bounds
+        ρ_p,0 the scenario's ``feature_noise``, the pixel noise). With ``rate_source =
+        "estimate"``, ρ_v,0 = ``rate_noise`` + :meth:`_rate_excess` (the measured occluder
+        speed beyond its noise) in both. The scenario's ``detector_error`` ε [px] (default 4) bounds
         both |ε_k| and the frame-to-frame change |ε_{k+1} − ε_k| that ε / T stands for
         (a change of 2ε would need the error to flip sign between two frames; consecutive
         frames see the same border cut and corner matching). Measured against the MuJoCo
@@ -636,12 +648,46 @@ class DualArmSlave(SlaveStation):
         """
         g0 = self._gains0
         age = max(0.0, t - self.frame_t)
+        rate0 = g0.rate_noise + (self._rate_excess(t, k) if self.rate_source == "estimate" else 0.0)
         z_max = float(np.max((occ_v - k["o_c"]) @ k["R_c"][:, 2]))
         inflate = self.detector_error * max(z_max, 0.0) / self.cam.fu
-        self.servo.g = replace(g0, rate_noise=g0.rate_noise + self.detector_error / FRAME_PERIOD,
-                               noise=g0.noise + self.detector_error + g0.rate_noise * age,
+        self.servo.g = replace(g0, rate_noise=rate0 + self.detector_error / FRAME_PERIOD,
+                               noise=g0.noise + self.detector_error + rate0 * age,
                                clearance_camera=g0.clearance_camera + inflate,
                                clearance_tool=g0.clearance_tool + inflate)
+
+    def _rate_excess(self, t: float, k: Mapping[str, np.ndarray]) -> float:
+        """The occluder's measured image speed beyond its noise [px/s] (``rate_source = "estimate"``).
+
+        The alpha-beta filter's velocity v̂ (world, the occluder's own motion) mapped into
+        the image by the point's interaction matrix at the filtered centre (camera frame
+        X, Y, Z): u̇ = f (Ẋ/Z − X Ż/Z²), v̇ = f (Ẏ/Z − Y Ż/Z²). Its noise at rest is Kalata's
+        σ_v (:meth:`~teleop.common.vision.track.AlphaBeta.velocity_noise`) of fixes ε px
+        off: 0.198 ε / T = 16 px/s at ε = 4 px; speeds below ``rate_gate`` σ_v (3: 47 px/s)
+        read as no motion, so the term is max(0, |v̂_img| − k σ_v), held from its last
+        peak with an exp(−Δt / ``rate_hold``) decay (the estimate lags the motion's end by
+        ~3 frames and S_O's exit reads ρ_v: without the hold, a base of 20 px/s gave the
+        moving occluder a second S_O). Measured (lockstep, render): at rest the filtered
+        image speed stays under 27 px/s in the nominal reach (the term 0 throughout);
+        in the moving occluder 10.5 px/s at p50 at rest, 99 px/s at p50 while sliding
+        (true 110 at p50, 132 at most, in view from ~3.5 s). 0 while no fresh fix (2.5
+        frame periods) or the centre is behind the camera.
+        """
+        f = self._occ_filter
+        if f.x is None or t - f.t > 2.5 * FRAME_PERIOD:
+            return 0.0
+        c = k["R_c"].T @ (f.x - k["o_c"])
+        if c[2] <= 0.0:
+            return 0.0
+        vc = k["R_c"].T @ f.v
+        J = np.array([[self.cam.fu / c[2], 0.0, -self.cam.fu * c[0] / c[2] ** 2],
+                      [0.0, self.cam.fv / c[2], -self.cam.fv * c[1] / c[2] ** 2]])
+        speed = float(np.linalg.norm(J @ vc))
+        self._rate_speed = speed
+        gate = self.rate_gate * f.velocity_noise(self.detector_error, FRAME_PERIOD)
+        held = self._rate_held[0] * float(np.exp(-(t - self._rate_held[1]) / self.rate_hold)) if self.rate_hold > 0 else 0.0
+        self._rate_held = (max(speed - gate, held, 0.0), t)
+        return self._rate_held[0]
 
     def close(self) -> None:
         if self.worker is not None:

@@ -90,6 +90,9 @@ def test_moving_occluder_is_pushed_away_from_the_tool():
     ("slave.options.occluder.size=[0.1,0,0.1]", "slave.options.occluder.size"),
     ("slave.options.camera.mode=\"photo\"", "slave.options.camera.mode"),
     ("slave.options.occlusion=3", "slave.options.occlusion"),
+    ("slave.options.rate_source=\"guess\"", "slave.options.rate_source"),
+    ("slave.options.rate_gate=-1", "slave.options.rate_gate"),
+    ("slave.options.rate_hold=-0.5", "slave.options.rate_hold"),
 ])
 def test_bad_options_name_their_key(override, key):
     from teleop.slave.dual_arm import DualArmSlave

@@ -17,6 +17,7 @@ SCEN = "deploy/scenarios/sec5_5_occlusion.toml"
 
 NOMINAL = f"""
 import json, os
+import numpy as np
 from teleop.common.runtime.scenario import load_scenario
 from teleop.runner import run_inprocess
 from teleop.summary import vision_summary
@@ -26,7 +27,10 @@ rec = run.slave.recorder
 cols = {{k: rec.columns(k) for k in rec._rows}}
 v = vision_summary(cols)["vision"]
 vis = cols["/vision"]
-print(json.dumps({{"gl": os.environ.get("MUJOCO_GL", ""), "occluded": v["occluded_frames"], "fov": v["fov_violations"],
+t = vis["t"]
+rate_rest = [float(vis["rate_bound"][t < 3.2].max()), float(vis["rate_bound"].min())]
+rate_slide = float(np.median(vis["rate_bound"][(t >= 3.5) & (t < 5.2)]))
+print(json.dumps({{"gl": os.environ.get("MUJOCO_GL", ""), "rate_rest": rate_rest, "rate_slide": rate_slide, "occluded": v["occluded_frames"], "fov": v["fov_violations"],
                   "states": v["states_visited"], "reached": v["goal_reached"], "t_end": float(vis["t"][-1]),
                   "frames": int(vis["frame"].max()) + 1, "age_max": float(vis["vision_age_s"].max()),
                   "age_min": float(vis["vision_age_s"].min()),
@@ -96,6 +100,9 @@ def test_nominal_reach_in_render_mode_is_occlusion_free():
     assert r["gl"] == "egl"
     assert r["occluded"] == 0 and r["fov"] == 0
     assert r["states"] == ["S_S", "S_A", "S_O", "S_A", "S_C"] and r["reached"]
+    # rate_source = "estimate": the resting occluder's filtered speed stays under the gate
+    # 3 σ_v (47 px/s), so ρ_v is rate_noise + ε/T = 20 + 80 px/s throughout
+    assert r["rate_rest"] == [100.0, 100.0] and r["rate_slide"] == 100.0
     # 20 Hz: one frame per 50 ms, the controller between frames on a measurement <= 52 ms old
     assert abs(r["frames"] - r["t_end"] / 0.05) <= 1
     # (logged after the tick: the frame is one period, 4 ms, old at its own record)
@@ -144,17 +151,22 @@ def test_vision_worker_measures_what_the_synchronous_frame_does():
 def test_moving_occluder_in_render_mode_with_the_derived_robust_bounds():
     """Fig. 5.9 measured from the images, the shipped scenario as it is: the occluder enters
     cut by the image border (PnP a few px off) and is seen every 50 ms; the render mode
-    derives the robust rows' bounds (5.19) from its measurement model (ρ_v = rate_noise
-    + detector_error / T, ρ_p = feature_noise + detector_error + rate_noise · age) and it never hides the tool."""
+    derives the robust rows' bounds (5.19) from its measurement model (ρ_v = ρ_v,0
+    + detector_error / T, ρ_p = feature_noise + detector_error + ρ_v,0 · age, ρ_v,0 =
+    rate_noise + the gated, held speed estimate) and it never hides the tool."""
     script = NOMINAL.replace(SCEN, "deploy/scenarios/sec5_5_moving_occluder.toml").replace(
         'print(json.dumps({', 'print(json.dumps({"rate": [float(vis["rate_bound"].min()), float(vis["rate_bound"].max())], '
         '"so_entries": sum(1 for tr in v["transitions"] if tr[2] == "S_O"), "transitions": v["transitions"], '
         '"noise": [float(vis["noise_bound"].min()), float(vis["noise_bound"].max())], ')
     assert "rate_noise" not in script and "moving_occluder" in script
     r = _run(script)
-    # ρ_v: 60 px/s + 4 px / 50 ms; ρ_p: 2 px + 4 px + 60 px/s x the age (<= 52 ms in lockstep)
-    assert r["rate"] == [140.0, 140.0]
-    assert 6.0 <= r["noise"][0] < 6.3 and 8.8 <= r["noise"][1] <= 9.2
+    # ρ_v: 60 px/s + 4 px / 50 ms, plus (rate_source = "estimate") the occluder's filtered
+    # image speed beyond 3 σ_v, held with a 1 s decay: none at rest before the slide, the
+    # sliding occluder's ~100 px/s less the 47 px/s gate while it slides (3.2-5.2 s)
+    assert r["rate"][0] == 140.0 and r["rate_rest"] == [140.0, 140.0]
+    assert 170.0 < r["rate_slide"] < 260.0 and r["rate"][1] < 300.0, r
+    # ρ_p: 2 px + 4 px + ρ_v,0 x the age (<= 52 ms in lockstep)
+    assert 6.0 <= r["noise"][0] < 6.3 and 8.8 <= r["noise"][1] <= 6.0 + (r["rate"][1] - 80.0) * 0.0521 + 1e-9
     assert r["occluded"] == 0 and r["fov"] == 0
     assert r["not_ok"] == 0                    # the clearance rows on, from the estimate
     assert r["states"][:3] == ["S_S", "S_A", "S_O"] and r["states"][-1] == "S_C" and r["reached"]

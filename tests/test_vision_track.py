@@ -19,6 +19,7 @@ def test_alpha_beta_follows_a_constant_velocity_with_kalatas_noise():
     tail = est[40:]
     np.testing.assert_allclose(tail.mean(axis=0), V, atol=0.005)
     sigma_v = sz * np.sqrt(2 * b * b / (a * (4 - 2 * a - b))) / T
+    assert abs(f.velocity_noise(sz, T) - sigma_v) < 1e-12 and abs(f.velocity_noise(1.0, 1.0) - 0.198) < 1e-3
     assert 0.85 * sigma_v < tail.std(axis=0).mean() < 1.15 * sigma_v, (tail.std(axis=0), sigma_v)
     # picks a velocity step up within a few frames (from rest)
     g = AlphaBeta()

@@ -21,6 +21,9 @@ Measured there against the scene's motion (α = 0.5): |v̂ − v| 4 cm/s at p50,
 while the occluder slides (its image speed estimated at 140 px/s p50, true 146); at rest
 the estimate's image speed is 20 px/s at p50 before the slide and 44 px/s at p50, 342 px/s
 at most after it (the occluder then 0.1 m from the camera and cut by the image border).
+(Those are |v̂| f / Z; the image-plane speed through the interaction matrix, which the
+robust rows' ``rate_source = "estimate"`` uses, reads 99 px/s at p50 while sliding, true
+110, and 10.5 px/s at p50 at rest: ``DualArmSlave._rate_excess`` gates it at 3 σ_v.)
 """
 
 from __future__ import annotations
@@ -44,6 +47,11 @@ class AlphaBeta:
     @property
     def beta(self) -> float:
         return self.alpha ** 2 / (2.0 - self.alpha)
+
+    def velocity_noise(self, sigma_z: float, T: float) -> float:
+        """Kalata's steady-state velocity noise σ_v of fixes with noise ``sigma_z`` every ``T`` [s]."""
+        a, b = self.alpha, self.beta
+        return sigma_z * float(np.sqrt(2.0 * b * b / (a * (4.0 - 2.0 * a - b)))) / T
 
     def reset(self, t: float, z: np.ndarray) -> None:
         """Starts a new track at the fix ``z`` (time ``t``), at rest."""
