@@ -32,7 +32,7 @@ optical axis: 90 = sideways, Fig. 5.11; 180 = upside down, Fig. 5.12), ``camera_
 occlusion rows; false shows what they do), ``t_b`` [s], ``feature_noise`` ρ_p [px],
 ``rate_noise`` ρ_v [px/s] (5.19; the render mode adds its measurement model's terms, ``detector_error``
 ε [px], :meth:`DualArmSlave._robust_bounds`), ``rate_source`` ("bound", default | "estimate": the
-render mode's ρ_v,0 adds the occluder's filtered image speed beyond ``rate_gate`` σ_v (default 3),
+render mode's ρ_v,0 adds the occluder's filtered image speed where it exceeds ``rate_gate`` σ_v (default 3),
 held with a ``rate_hold`` [s] decay (default 1; 0: none), :meth:`DualArmSlave._rate_excess`), ``clearance`` (bool, default true: the servo's
 clearance rows of the camera and the tool from the occluder, :mod:`~teleop.common.vision.servo`;
 in the render mode from the PnP estimate, grown by its error bound, :meth:`DualArmSlave._robust_bounds`), ``occluder_quadrant`` ("auto" | "tl" | "tr" | "bl" |
@@ -657,21 +657,27 @@ class DualArmSlave(SlaveStation):
                                clearance_tool=g0.clearance_tool + inflate)
 
     def _rate_excess(self, t: float, k: Mapping[str, np.ndarray]) -> float:
-        """The occluder's measured image speed beyond its noise [px/s] (``rate_source = "estimate"``).
+        """The occluder's measured image speed, where it exceeds its noise [px/s] (``rate_source = "estimate"``).
 
         The alpha-beta filter's velocity v̂ (world, the occluder's own motion) mapped into
         the image by the point's interaction matrix at the filtered centre (camera frame
         X, Y, Z): u̇ = f (Ẋ/Z − X Ż/Z²), v̇ = f (Ẏ/Z − Y Ż/Z²). Its noise at rest is Kalata's
         σ_v (:meth:`~teleop.common.vision.track.AlphaBeta.velocity_noise`) of fixes ε px
-        off: 0.198 ε / T = 16 px/s at ε = 4 px; speeds below ``rate_gate`` σ_v (3: 47 px/s)
-        read as no motion, so the term is max(0, |v̂_img| − k σ_v), held from its last
-        peak with an exp(−Δt / ``rate_hold``) decay (the estimate lags the motion's end by
-        ~3 frames and S_O's exit reads ρ_v: without the hold, a base of 20 px/s gave the
-        moving occluder a second S_O). Measured (lockstep, render): at rest the filtered
-        image speed stays under 27 px/s in the nominal reach (the term 0 throughout);
-        in the moving occluder 10.5 px/s at p50 at rest, 99 px/s at p50 while sliding
-        (true 110 at p50, 132 at most, in view from ~3.5 s). 0 while no fresh fix (2.5
-        frame periods) or the centre is behind the camera.
+        off: 0.198 ε / T = 16 px/s at ε = 4 px. A detection gate: a speed below
+        ``rate_gate`` σ_v (3: 47 px/s) reads as no motion (0), one above it counts whole;
+        the term is held from its last peak with an exp(−Δt / ``rate_hold``) decay (the
+        estimate lags the slide's end by ~3 frames and S_O's exit reads ρ_v; the at-rest
+        noise peaks are kept under the gate, not smoothed). 0 while there is no fresh fix
+        (2.5 frame periods) or the centre is behind the camera.
+
+        Measured (lockstep, render, the moving occluder, ``rate_noise`` 20): the filtered
+        image speed 3.5 px/s at p50, 12 at p90, 42 at most at rest; while the occluder
+        slides (3.5-5.2 s) the term is 123 px/s at p50 against the true 129, so
+        ``rate_noise`` + the term covers the true image speed on 88 % of those ticks (97 %
+        with ε/T). Variants, S_O entries (render moving occluder / render nominal): the hand-set
+        bound alone 1 / 1 (``rate_noise`` 60); max(0, |v̂| − 3σ_v) without a hold 2 with
+        ``rate_noise`` 20 (1 with 60); |v̂| + 3σ_v once above the gate, no hold, 2; this
+        (gate, hold 1 s) 1 / 1; the raw estimate (max(60, |v̂|), earlier) 1 / 2.
         """
         f = self._occ_filter
         if f.x is None or t - f.t > 2.5 * FRAME_PERIOD:
@@ -686,7 +692,7 @@ class DualArmSlave(SlaveStation):
         self._rate_speed = speed
         gate = self.rate_gate * f.velocity_noise(self.detector_error, FRAME_PERIOD)
         held = self._rate_held[0] * float(np.exp(-(t - self._rate_held[1]) / self.rate_hold)) if self.rate_hold > 0 else 0.0
-        self._rate_held = (max(speed - gate, held, 0.0), t)
+        self._rate_held = (max(speed if speed > gate else 0.0, held), t)
         return self._rate_held[0]
 
     def close(self) -> None:

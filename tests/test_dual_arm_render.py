@@ -160,13 +160,13 @@ def test_moving_occluder_in_render_mode_with_the_derived_robust_bounds():
         '"noise": [float(vis["noise_bound"].min()), float(vis["noise_bound"].max())], ')
     assert "rate_noise" not in script and "moving_occluder" in script
     r = _run(script)
-    # ρ_v: 60 px/s + 4 px / 50 ms, plus (rate_source = "estimate") the occluder's filtered
-    # image speed beyond 3 σ_v, held with a 1 s decay: none at rest before the slide, the
-    # sliding occluder's ~100 px/s less the 47 px/s gate while it slides (3.2-5.2 s)
-    assert r["rate"][0] == 140.0 and r["rate_rest"] == [140.0, 140.0]
-    assert 170.0 < r["rate_slide"] < 260.0 and r["rate"][1] < 300.0, r
+    # ρ_v: 20 px/s + 4 px / 50 ms, plus (rate_source = "estimate") the occluder's filtered
+    # image speed where it exceeds 3 σ_v (47 px/s), held with a 1 s decay: none at rest
+    # before the slide, ~120 px/s (true ~130) while it slides (3.2-5.2 s)
+    assert r["rate"][0] == 100.0 and r["rate_rest"] == [100.0, 100.0]
+    assert 190.0 < r["rate_slide"] < 260.0 and r["rate"][1] < 300.0, r
     # ρ_p: 2 px + 4 px + ρ_v,0 x the age (<= 52 ms in lockstep)
-    assert 6.0 <= r["noise"][0] < 6.3 and 8.8 <= r["noise"][1] <= 6.0 + (r["rate"][1] - 80.0) * 0.0521 + 1e-9
+    assert 6.0 <= r["noise"][0] < 6.3 and 6.9 <= r["noise"][1] <= 6.0 + (r["rate"][1] - 80.0) * 0.0521 + 1e-9
     assert r["occluded"] == 0 and r["fov"] == 0
     assert r["not_ok"] == 0                    # the clearance rows on, from the estimate
     assert r["states"][:3] == ["S_S", "S_A", "S_O"] and r["states"][-1] == "S_C" and r["reached"]
