@@ -51,7 +51,10 @@ size), slowing within ``approach_slowdown`` [m] of it; a way that would run into
 occluder goes round it (past the corner of its footprint, 5 cm off, of the shorter way).
 The person does not know the occlusion constraint: they go straight at the goal, behind
 the occluder if it lies across the image, which is what the thesis's operator tries
-(Figs. 5.6b, 5.10).
+(Figs. 5.6b, 5.10). ``operator_behind`` = [[t0, t1], ...] [s] (image operator only): in
+those windows the person aims at the occluder's centroid seen in the image (at the tool's
+own depth) instead of at the goal, trying to bring the tool behind it once more, as the
+thesis's user does in configuration A ("the user tries again", Fig. 5.10).
 
 Logged: ``/vision`` each tick (state, features, the mj_ray judge of occlusion,
 camera-frame master and tool velocities), read by the summary's ``vision`` block.
@@ -127,6 +130,16 @@ def _vec(v: Any, n: int, key: str) -> np.ndarray:
     return np.array([number(x, f"{key}[{i}]") for i, x in enumerate(v)])
 
 
+def _windows(v: Any, key: str) -> np.ndarray:
+    """``[[t0, t1], ...]`` with 0 <= t0 < t1, in increasing order, as an (m, 2) array."""
+    if not isinstance(v, (list, tuple)):
+        raise ConfigError(key, f"must be a list of [t0, t1] windows [s], got {v!r}")
+    arr = np.array([_vec(w, 2, f"{key}[{i}]") for i, w in enumerate(v)]).reshape(-1, 2)
+    if np.any(arr[:, 0] < 0.0) or np.any(arr[:, 1] <= arr[:, 0]) or np.any(arr[1:, 0] < arr[:-1, 1]):
+        raise ConfigError(key, f"windows need 0 <= t0 < t1, in order and apart, got {v!r}")
+    return arr
+
+
 def _table(opts: Mapping[str, Any], name: str, key: str) -> Mapping[str, Any]:
     t = opts.get(name, {})
     if not isinstance(t, Mapping):
@@ -143,7 +156,7 @@ def _pad8(poly: np.ndarray) -> np.ndarray:
 
 _KNOWN = {"camera_roll", "camera_base", "tool_base", "q0", "velocity_scale", "goal", "occluder", "camera", "occlusion", "t_b",
           "feature_noise", "rate_noise", "occluder_quadrant", "goal_radius", "solver", "operator",
-          "approach_slowdown", "clearance", "detector_error", "rate_source", "rate_gate", "rate_hold"}
+          "approach_slowdown", "clearance", "detector_error", "rate_source", "rate_gate", "rate_hold", "operator_behind"}
 
 
 class DualArmSlave(SlaveStation):
@@ -245,6 +258,10 @@ class DualArmSlave(SlaveStation):
         solver = o.get("solver", "piqp")
         self.operator = choice(o.get("operator", "script"), f"{key}.operator", ("script", "image"))
         self.slowdown = number(o.get("approach_slowdown", 0.05), f"{key}.approach_slowdown", lo=0.0, lo_open=True)
+        #: [[t0, t1], ...]: when the image operator tries to bring the tool behind the occluder
+        self.behind = _windows(o.get("operator_behind", []), f"{key}.operator_behind")
+        if len(self.behind) and self.operator != "image":
+            raise ConfigError(f"{key}.operator_behind", 'steers the image operator: needs operator = "image"')
         roll = number(o.get("camera_roll", 0.0), f"{key}.camera_roll", lo=-180.0, hi=180.0)
         self.scene = DualArmScene(cb, tb, self.goal, self.occluder, q0, dt, st.substep,
                                   fovy_deg=float(np.degrees(2 * np.arctan(h / (2 * f)))),
@@ -377,14 +394,24 @@ class DualArmSlave(SlaveStation):
             best = min(free, key=lambda q: float(np.linalg.norm(centre + np.array(sign[q]) * centre / 2 - p_o)))
         return best
 
-    def _image_operator(self, speed: float, k: Mapping[str, np.ndarray], goal_v: np.ndarray) -> np.ndarray:
+    def _image_operator(self, speed: float, k: Mapping[str, np.ndarray], goal_v: np.ndarray, t: float) -> np.ndarray:
         """The tool velocity [m/s, camera frame] a person steering by the image asks for
         (``operator = "image"``, module docstring): at ``speed``, from the tool point seen
         in the last image towards the goal's top seen there, each back-projected at its
-        depth (the tool's from the arm, the goal's from its estimate)."""
+        depth (the tool's from the arm, the goal's from its estimate). Within an
+        ``operator_behind`` window the aim is the occluder's centroid seen in the image,
+        at the tool's own depth: the person tries to bring the tool behind it (Fig. 5.10)."""
         out = self._last
         if out is None or speed <= 0.0:
             return np.zeros(3)
+        if len(self.behind) and bool(np.any((self.behind[:, 0] <= t) & (t < self.behind[:, 1]))):
+            Zt = float((k["p_tool"] - k["o_c"]) @ k["R_c"][:, 2])
+            if Zt <= 1e-3 or not np.all(np.isfinite(out.p_o)):
+                return np.zeros(3)
+            x_t = np.append(self.cam.normalised(out.p_t)[0], 1.0) * Zt
+            d = np.append(self.cam.normalised(out.p_o)[0], 1.0) * Zt - x_t
+            dist = float(np.linalg.norm(d))
+            return np.zeros(3) if dist < 1e-6 else speed * d / dist
         top = goal_v[goal_v[:, 2] >= goal_v[:, 2].max() - 1e-9].mean(axis=0)
         Zg = float((top - k["o_c"]) @ k["R_c"][:, 2])
         Zt = float((k["p_tool"] - k["o_c"]) @ k["R_c"][:, 2])
@@ -469,7 +496,7 @@ class DualArmSlave(SlaveStation):
             goal_v, occ_v = self.goal.vertices(), self.occluder.vertices(self.scene.occluder_center)
         self.v_m_c = self.k_v * np.asarray(ref.x_md, float) if tele else np.zeros(3)
         if tele and self.operator == "image":
-            self.v_m_c = self._image_operator(float(np.linalg.norm(self.v_m_c)), k, goal_v)
+            self.v_m_c = self._image_operator(float(np.linalg.norm(self.v_m_c)), k, goal_v, t)
         v_tele = k["R_c"] @ self.v_m_c
         self._p_o_ref = self._o_ref(k)
         # the occluder's own velocity, for S_O's exit (5.39) only: geometric mode, from its

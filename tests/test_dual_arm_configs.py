@@ -22,6 +22,10 @@ CONFIGS = {"A": "sec5_5_config_a.toml", "B": "sec5_5_config_b.toml", "C": "sec5_
 #: the free quadrant on the table's side (image signs of u − 320, v − 240), the thesis's:
 #: A lower right, B lower right, C upper right
 QUADRANT = {"A": (1, 1), "B": (1, 1), "C": (1, -1)}
+#: the states each configuration visits: in A the operator tries again once back in S_A
+#: (``operator_behind``) and S_O comes back, as in the thesis's Fig. 5.10
+STATES = {"A": ["S_S", "S_A", "S_O", "S_A", "S_O", "S_A", "S_C"],
+          "B": ["S_S", "S_A", "S_O", "S_A", "S_C"], "C": ["S_S", "S_A", "S_O", "S_A", "S_C"]}
 
 
 def _run(path: Path, extra: list[str]) -> tuple[dict, dict]:
@@ -45,12 +49,15 @@ def runs():
     return out
 
 
+def _s_o_episodes(vis: dict) -> list[np.ndarray]:
+    """Indices of the ticks of each S_O episode, in order."""
+    so = np.flatnonzero([s == "S_O" for s in vis["state"]])
+    return np.split(so, np.flatnonzero(np.diff(so) > 1) + 1) if so.size else []
+
+
 def _first_s_o(vis: dict) -> np.ndarray:
     """Indices of the ticks of the first S_O episode."""
-    so = np.array([s == "S_O" for s in vis["state"]])
-    i0 = int(np.argmax(so))
-    n = int(np.argmin(so[i0:])) if not so[i0:].all() else len(so) - i0
-    return np.arange(i0, i0 + n)
+    return _s_o_episodes(vis)[0]
 
 
 @pytest.mark.parametrize("name", sorted(CONFIGS))
@@ -60,7 +67,7 @@ def test_config_is_occlusion_free_and_reaches_the_goal(runs, name):
     assert v["fov_violations"] == 0, name
     assert v["goal_reached"], name
     # an occlusion row bound, S_O moved the camera, back to the approach, the reach ended in S_C
-    assert v["states_visited"] == ["S_S", "S_A", "S_O", "S_A", "S_C"], name
+    assert v["states_visited"] == STATES[name], name
     assert vis["occlusion_active"].any(), name
 
 
@@ -78,6 +85,25 @@ def test_s_o_pushes_the_occluder_to_the_table_side_quadrant(runs, name):
     # the free quadrant: neither the tool's nor the goal's reference is in it
     for ref in ("p_t_ref", "p_g_ref"):
         assert not np.all(np.sign(vis[ref][0] - centre) == sign), (name, ref)
+
+
+def test_a_second_try_in_a_brings_s_o_back_to_the_same_quadrant(runs):
+    """Fig. 5.10: back in S_A "the user tries again to bring the TCP behind the object
+    [...], the controller solves the occlusion risk by pushing the object in the same
+    quadrant as before, and then enters the Conclusion phase". The second S_O starts
+    within the operator's try (``operator_behind``), pushes the occluder further into the
+    lower right (measured: +56 px right, +4 px down), and S_C follows."""
+    (v, vis), _ = runs["A"]
+    first, second = _s_o_episodes(vis)
+    t0, t1 = (float(x) for x in load_scenario(SCEN / CONFIGS["A"], []).slave.options["operator_behind"][0])
+    assert vis["t"][first[-1]] < t0 <= vis["t"][second[0]] < t1, (vis["t"][first[-1]], vis["t"][second[0]])
+    sign = np.array(QUADRANT["A"])
+    centre = np.array([320.0, 240.0])
+    assert np.all(np.sign(vis["p_o_ref"][second] - centre) == sign)
+    assert np.all(vis["p_o_ref"][second] == vis["p_o_ref"][first[-1]])   # the quadrant of the first episode
+    move = sign * (vis["p_o"][second[-1]] - vis["p_o"][second[0]])
+    assert move[0] > 10.0 and move[1] >= 0.0, move
+    assert [tr[2] for tr in v["transitions"]][-1] == "S_C"
 
 
 def test_the_closer_upside_down_camera_moves_the_occluder_faster(runs):
@@ -155,6 +181,9 @@ def test_nominal_reach_with_the_image_operator_is_robust_to_the_seed(seed):
     ("slave.options.clearance=2", "slave.options.clearance"),
     ("slave.options.camera.worker=1", "slave.options.camera.worker"),
     ('slave.options.occluder_quadrant="up"', "slave.options.occluder_quadrant"),
+    ("slave.options.operator_behind=[[2.0,1.0]]", "slave.options.operator_behind"),
+    ("slave.options.operator_behind=[[1.0,3.0],[2.0,4.0]]", "slave.options.operator_behind"),
+    ("slave.options.operator_behind=[1.0,2.0]", "slave.options.operator_behind[0]"),
 ])
 def test_bad_new_options_name_their_key(override, key):
     from teleop.common.errors import ConfigError
@@ -163,3 +192,12 @@ def test_bad_new_options_name_their_key(override, key):
     with pytest.raises(ConfigError) as e:
         DualArmSlave(load_scenario(SCEN / "sec5_5_config_b.toml", [override]))
     assert e.value.key == key
+
+
+def test_operator_behind_needs_the_image_operator():
+    from teleop.common.errors import ConfigError
+    from teleop.slave.dual_arm import DualArmSlave
+
+    with pytest.raises(ConfigError) as e:
+        DualArmSlave(load_scenario(SCEN / CONFIGS["A"], ['slave.options.operator="script"']))
+    assert e.value.key == "slave.options.operator_behind" and "image" in str(e.value)
