@@ -54,12 +54,18 @@ class PinholeCamera:
     def project(self, P_c: np.ndarray) -> np.ndarray:
         """Pixels (m, 2) of points (m, 3) in the camera frame (5.1)."""
         P = np.atleast_2d(P_c)
-        return np.column_stack([self.fu * P[:, 0] / P[:, 2] + self.ou, self.fv * P[:, 1] / P[:, 2] + self.ov])
+        out = np.empty((P.shape[0], 2))
+        out[:, 0] = self.fu * P[:, 0] / P[:, 2] + self.ou
+        out[:, 1] = self.fv * P[:, 1] / P[:, 2] + self.ov
+        return out
 
     def normalised(self, p: np.ndarray) -> np.ndarray:
         """Normalised coordinates (x, y) of pixels (m, 2)."""
         p = np.atleast_2d(p)
-        return np.column_stack([(p[:, 0] - self.ou) / self.fu, (p[:, 1] - self.ov) / self.fv])
+        out = np.empty((p.shape[0], 2))
+        out[:, 0] = (p[:, 0] - self.ou) / self.fu
+        out[:, 1] = (p[:, 1] - self.ov) / self.fv
+        return out
 
     @property
     def matrix(self) -> np.ndarray:

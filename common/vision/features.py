@@ -23,6 +23,21 @@ import numpy as np
 
 from .camera import PinholeCamera
 
+try:  # numpy.einsum without its dispatch layer (what np.einsum calls when optimize=False)
+    from numpy._core.multiarray import c_einsum as _einsum
+except ImportError:  # pragma: no cover - other numpy layouts
+    _einsum = np.einsum
+_ROLL: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+_EYE2_ROWS = np.eye(2)[:, None, :]
+
+
+def _neighbours(m: int) -> tuple[np.ndarray, np.ndarray]:
+    """Indices of the next and the previous vertex of m: ``np.roll(a, -1 / +1, axis=0)``."""
+    ix = _ROLL.get(m)
+    if ix is None:
+        ix = _ROLL[m] = (np.roll(np.arange(m), -1), np.roll(np.arange(m), 1))
+    return ix
+
 __all__ = ["camera_jacobian", "convex_hull", "own_image_velocity", "pixel_interaction", "polygon_moments", "polygon_features",
            "tool_point_features", "world_point_features"]
 
@@ -40,10 +55,21 @@ def pixel_interaction(cam: PinholeCamera, P_c: np.ndarray) -> np.ndarray:
     P = np.atleast_2d(P_c)
     Z = P[:, 2]
     x, y = P[:, 0] / Z, P[:, 1] / Z
-    zero = np.zeros_like(Z)
-    Lx = np.stack([-1.0 / Z, zero, x / Z, x * y, -(1.0 + x * x), y], axis=1)
-    Ly = np.stack([zero, -1.0 / Z, y / Z, 1.0 + y * y, -x * y, -x], axis=1)
-    return np.stack([cam.fu * Lx, cam.fv * Ly], axis=1)
+    fu, fv = cam.fu, cam.fv
+    out = np.empty((P.shape[0], 2, 6))
+    out[:, 0, 0] = fu * (-1.0 / Z)
+    out[:, 0, 1] = fu * 0.0
+    out[:, 0, 2] = fu * (x / Z)
+    out[:, 0, 3] = fu * (x * y)
+    out[:, 0, 4] = fu * -(1.0 + x * x)
+    out[:, 0, 5] = fu * y
+    out[:, 1, 0] = fv * 0.0
+    out[:, 1, 1] = fv * (-1.0 / Z)
+    out[:, 1, 2] = fv * (y / Z)
+    out[:, 1, 3] = fv * (1.0 + y * y)
+    out[:, 1, 4] = fv * (-x * y)
+    out[:, 1, 5] = fv * -x
+    return out
 
 
 def own_image_velocity(cam: PinholeCamera, R: np.ndarray, o: np.ndarray, P_w: np.ndarray,
@@ -52,7 +78,7 @@ def own_image_velocity(cam: PinholeCamera, R: np.ndarray, o: np.ndarray, P_w: np
     by a still camera: ṗ = −L_v R^T V (the translational columns of (5.2), the motion
     the point's own, Sec. 5.3.1's −L_a [v_a^c 0])."""
     L = pixel_interaction(cam, (np.atleast_2d(P_w) - o) @ R)[:, :, :3]
-    return -np.einsum("kij,kj->ki", L, np.atleast_2d(V_w) @ R)
+    return -_einsum("kij,kj->ki", L, np.atleast_2d(V_w) @ R)
 
 
 def world_point_features(cam: PinholeCamera, R: np.ndarray, o: np.ndarray, J_c: np.ndarray,
@@ -88,7 +114,9 @@ def polygon_moments(p: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, np.nd
         (2, m, 2) = ∂c/∂p_i.
     """
     p = np.asarray(p, float)
-    q = np.roll(p, -1, axis=0)                      # p_{i+1}
+    m = len(p)
+    nxt, prv = _neighbours(m)
+    q = p[nxt]                                      # p_{i+1}
     cr = p[:, 0] * q[:, 1] - q[:, 0] * p[:, 1]
     A2 = cr.sum()                                   # 2 a (signed)
     sgn = 1.0 if A2 >= 0 else -1.0
@@ -96,16 +124,20 @@ def polygon_moments(p: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, np.nd
     S = ((p + q) * cr[:, None]).sum(axis=0)         # 6 a_signed c
     c = S / (3.0 * A2) if A2 != 0 else p.mean(axis=0)
     # ∂cr_i/∂p_i = (v_{i+1}, −u_{i+1}); ∂cr_{i−1}/∂p_i = (−v_{i−1}, u_{i−1})
-    r = np.roll(p, 1, axis=0)                       # p_{i−1}
-    dcr_self = np.column_stack([q[:, 1], -q[:, 0]])
-    dcr_prev = np.column_stack([-r[:, 1], r[:, 0]])
+    r = p[prv]                                      # p_{i−1}
+    dcr_self = np.empty((m, 2))
+    dcr_self[:, 0] = q[:, 1]
+    dcr_self[:, 1] = -q[:, 0]
+    dcr_prev = np.empty((m, 2))
+    dcr_prev[:, 0] = -r[:, 1]
+    dcr_prev[:, 1] = r[:, 0]
     dA2 = dcr_self + dcr_prev                       # ∂(2a_signed)/∂p_i
     da = 0.5 * sgn * dA2
     # S = Σ_j (p_j + p_{j+1}) cr_j: ∂S/∂p_i = (cr_i + cr_{i−1}) I + (p_i + p_{i+1}) ⊗ dcr_self
     #                                            + (p_{i−1} + p_i) ⊗ dcr_prev
-    crp = np.roll(cr, 1)
-    dS = (np.einsum("ij,ik->jik", p + q, dcr_self) + np.einsum("ij,ik->jik", r + p, dcr_prev)
-          + (cr + crp)[None, :, None] * np.eye(2)[:, None, :])
+    crp = cr[prv]
+    dS = (_einsum("ij,ik->jik", p + q, dcr_self) + _einsum("ij,ik->jik", r + p, dcr_prev)
+          + (cr + crp)[None, :, None] * _EYE2_ROWS)
     dc = (dS - S[:, None, None] * dA2[None, :, :] / A2) / (3.0 * A2) if A2 != 0 else np.zeros((2, m, 2))
     return a, c, da, dc
 
@@ -116,7 +148,7 @@ def polygon_features(p: np.ndarray, P: np.ndarray) -> tuple[float, np.ndarray, n
     Returns ``(a, c, P_a (n,), P_com (2, n))``: ``ȧ = P_a q̇``, ``ċ = P_com q̇``.
     """
     a, c, da, dc = polygon_moments(p)
-    return a, c, np.einsum("ik,ikn->n", da, P), np.einsum("jik,ikn->jn", dc, P)
+    return a, c, _einsum("ik,ikn->n", da, P), _einsum("jik,ikn->jn", dc, P)
 
 
 def convex_hull(p: np.ndarray) -> np.ndarray:

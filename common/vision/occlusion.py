@@ -40,8 +40,33 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["EdgeRow", "closing_speed", "edge_row", "gronwall_row", "inside_convex", "occlusion_rows", "polygon_distance",
-           "segment_crosses_polygon"]
+__all__ = ["EdgeRow", "closing_speed", "edge_row", "gronwall_row", "inside_convex", "occlusion_row_block", "occlusion_rows",
+           "polygon_distance", "segment_crosses_polygon"]
+
+try:  # numpy.einsum without its dispatch layer (what np.einsum calls when optimize=False)
+    from numpy._core.multiarray import c_einsum as _einsum
+except ImportError:  # pragma: no cover - other numpy layouts
+    _einsum = np.einsum
+_NEXT: dict[int, np.ndarray] = {}
+
+
+def _next(m: int) -> np.ndarray:
+    """Indices ``[1, ..., m−1, 0]``: ``a[_next(m)]`` is ``np.roll(a, -1, axis=0)`` (the next
+    vertex), cached."""
+    ix = _NEXT.get(m)
+    if ix is None:
+        ix = _NEXT[m] = np.roll(np.arange(m), -1)
+    return ix
+
+
+def _dot_rows(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Row-wise dot products ``einsum("ij,ij->i", x, y)``."""
+    return _einsum("ij,ij->i", x, y)
+
+
+def _norm_rows(x: np.ndarray) -> np.ndarray:
+    """``np.linalg.norm(x, axis=1)`` by the same operations (sqrt of the reduced squares)."""
+    return np.sqrt(np.add.reduce(x * x, axis=1))
 
 
 @dataclass(frozen=True)
@@ -106,68 +131,78 @@ def edge_row(p_t: np.ndarray, P_t: np.ndarray, p_a: np.ndarray, P_a: np.ndarray,
     return EdgeRow(A=A, b=b, s=s, value=float(A @ qdot) - b)
 
 
-def occlusion_rows(p_t: np.ndarray, P_t: np.ndarray, poly: np.ndarray, P_poly: np.ndarray, qdot: np.ndarray,
-                   t_b: float, noise: float = 0.0, rate_noise: float = 0.0,
-                   drift_t: np.ndarray | None = None, drift_poly: np.ndarray | None = None) -> list[EdgeRow]:
-    """The rows of every edge of the polygon ``poly`` (m, 2) (Jacobians (m, 2, n)).
+def occlusion_row_block(p_t: np.ndarray, P_t: np.ndarray, poly: np.ndarray, P_poly: np.ndarray, qdot: np.ndarray,
+                        t_b: float, noise: float = 0.0, rate_noise: float = 0.0,
+                        drift_t: np.ndarray | None = None, drift_poly: np.ndarray | None = None
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The rows ``A q̇ >= b`` of every edge of the polygon ``poly`` (m, 2) (Jacobians (m, 2, n)),
+    stacked: ``(A (k, n), b (k,), s (k,), value (k,))``, value = A q̇ − b.
 
     Per edge, the row at the parabola's minimum s̄ (5.11) and, where it differs, the row
-    at the edge point closest to p_t. Both are instances of the "for all s" of (5.8),
+    at the edge point closest to p_t, in that order. Both are instances of the "for all s" of (5.8),
     so the second only adds a valid row; it does not depend on q̇, which keeps the row
     set from chattering when q̇ (hence s̄) jumps between ticks of a discrete controller.
     All edges at once (the same arithmetic as :func:`edge_row`, which is its reference).
     """
     poly = np.asarray(poly, float)
     m = len(poly)
-    a, b = poly, np.roll(poly, -1, axis=0)
-    Pa, Pb = P_poly, np.roll(P_poly, -1, axis=0)
+    nx = _next(m)
+    a, b = poly, poly[nx]
+    Pa, Pb = P_poly, P_poly[nx]
     dt_ = np.zeros(2) if drift_t is None else np.asarray(drift_t, float)
     if drift_poly is None:
         da_ = db_ = np.zeros((m, 2))
     else:
         da_ = np.asarray(drift_poly, float)
-        db_ = np.roll(da_, -1, axis=0)
+        db_ = da_[nx]
     e_a = a - p_t
     d = b - a
     de_P = Pa - P_t[None]
     dd_P = Pb - Pa
     ed_a = de_P @ qdot + da_ - dt_
     dd = dd_P @ qdot + db_ - da_
-    dd2 = np.einsum("ij,ij->i", d, d)
+    dd2 = _dot_rows(d, d)
     safe = np.where(dd2 > 0, dd2, 1.0)
-    s0 = np.where(dd2 > 0, np.clip(-np.einsum("ij,ij->i", e_a, d) / safe, 0.0, 1.0), 0.0)
+    s0 = np.where(dd2 > 0, np.clip(-_dot_rows(e_a, d) / safe, 0.0, 1.0), 0.0)
     e0 = e_a + s0[:, None] * d
-    n0 = np.linalg.norm(e0, axis=1)
+    n0 = _norm_rows(e0)
     u = np.where(n0[:, None] > 1e-12, e0 / np.where(n0 > 1e-12, n0, 1.0)[:, None], 0.0)
     dp, dv = -noise * u, -rate_noise * u
     et = e_a + dp
-    c2 = dd2 + t_b * np.einsum("ij,ij->i", d, dd)
-    c1 = 2.0 * np.einsum("ij,ij->i", et, d) + t_b * (np.einsum("ij,ij->i", et, dd)
-                                                     + np.einsum("ij,ij->i", d, ed_a + dv))
-    c0 = np.einsum("ij,ij->i", et, et) + t_b * np.einsum("ij,ij->i", et, ed_a + dv)
+    c2 = dd2 + t_b * _dot_rows(d, dd)
+    edv = ed_a + dv
+    c1 = 2.0 * _dot_rows(et, d) + t_b * (_dot_rows(et, dd) + _dot_rows(d, edv))
+    c0 = _dot_rows(et, et) + t_b * _dot_rows(et, edv)
     vert = np.where(c2 > 1e-12, -c1 / np.where(c2 > 1e-12, 2.0 * c2, 1.0), -1.0)
     inside = (c2 > 1e-12) & (vert > 0.0) & (vert < 1.0)
-    cand = np.stack([np.zeros(m), np.ones(m), np.where(inside, vert, 0.0)], axis=1)
+    cand = np.empty((m, 3))
+    cand[:, 0] = 0.0
+    cand[:, 1] = 1.0
+    cand[:, 2] = np.where(inside, vert, 0.0)
     val = c2[:, None] * cand ** 2 + c1[:, None] * cand + c0[:, None]
     val[:, 2] = np.where(inside, val[:, 2], np.inf)
     sbar = cand[np.arange(m), np.argmin(val, axis=1)]
+    both = np.concatenate([sbar, s0])
+    es = np.concatenate([et, et]) + both[:, None] * np.concatenate([d, d])
+    A = t_b * _einsum("ik,ikn->in", es, np.concatenate([de_P, de_P]) + both[:, None, None] * np.concatenate([dd_P, dd_P]))
+    extra = np.concatenate([da_ - dt_, da_ - dt_]) + both[:, None] * np.concatenate([db_ - da_, db_ - da_]) \
+        + np.concatenate([dv, dv])
+    bb = -(_dot_rows(es, es) + t_b * _dot_rows(es, extra))
+    f = A @ qdot - bb
+    # edge i's s̄ row, then its s_0 row where that differs
+    keep = np.empty(2 * m, dtype=bool)
+    keep[0::2] = True
+    keep[1::2] = np.abs(s0 - sbar) > 1e-6
+    order = np.arange(2 * m).reshape(2, m).T.reshape(-1)[keep]
+    return A[order], bb[order], both[order], f[order]
 
-    def rows(sv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        es = et + sv[:, None] * d
-        A = t_b * np.einsum("ik,ikn->in", es, de_P + sv[:, None, None] * dd_P)
-        extra = (da_ - dt_) + sv[:, None] * (db_ - da_) + dv
-        bb = -(np.einsum("ij,ij->i", es, es) + t_b * np.einsum("ij,ij->i", es, extra))
-        return A, bb
 
-    A1, b1 = rows(sbar)
-    A2, b2 = rows(s0)
-    f1, f2 = A1 @ qdot - b1, A2 @ qdot - b2
-    out: list[EdgeRow] = []
-    for i in range(m):
-        out.append(EdgeRow(A=A1[i], b=float(b1[i]), s=float(sbar[i]), value=float(f1[i])))
-        if abs(s0[i] - sbar[i]) > 1e-6:
-            out.append(EdgeRow(A=A2[i], b=float(b2[i]), s=float(s0[i]), value=float(f2[i])))
-    return out
+def occlusion_rows(p_t: np.ndarray, P_t: np.ndarray, poly: np.ndarray, P_poly: np.ndarray, qdot: np.ndarray,
+                   t_b: float, noise: float = 0.0, rate_noise: float = 0.0,
+                   drift_t: np.ndarray | None = None, drift_poly: np.ndarray | None = None) -> list[EdgeRow]:
+    """:func:`occlusion_row_block` as one :class:`EdgeRow` per row."""
+    A, b, s, f = occlusion_row_block(p_t, P_t, poly, P_poly, qdot, t_b, noise, rate_noise, drift_t, drift_poly)
+    return [EdgeRow(A=A[i], b=float(b[i]), s=float(s[i]), value=float(f[i])) for i in range(len(b))]
 
 
 def gronwall_row(A: np.ndarray, b: float, qdot: np.ndarray, drift: float, delta: float) -> tuple[np.ndarray, float]:
@@ -178,10 +213,10 @@ def gronwall_row(A: np.ndarray, b: float, qdot: np.ndarray, drift: float, delta:
 def inside_convex(p: np.ndarray, poly: np.ndarray, margin: float = 0.0) -> bool:
     """Whether p lies inside the convex polygon (either orientation), by ``margin`` [px] at least."""
     poly = np.asarray(poly, float)
-    q = np.roll(poly, -1, axis=0)
+    q = poly[_next(len(poly))]
     e = q - poly
     cr = e[:, 0] * (p[1] - poly[:, 1]) - e[:, 1] * (p[0] - poly[:, 0])
-    ln = np.linalg.norm(e, axis=1)
+    ln = _norm_rows(e)
     dist = cr / np.where(ln > 0, ln, 1.0)
     return bool(np.all(dist > margin) or np.all(dist < -margin))
 
@@ -193,10 +228,10 @@ def polygon_distance(p: np.ndarray, poly: np.ndarray) -> float:
     if len(poly) >= 3 and inside_convex(p, poly):
         return 0.0
     a = poly
-    d = np.roll(poly, -1, axis=0) - a
-    dd = np.einsum("ij,ij->i", d, d)
-    s = np.clip(np.einsum("ij,ij->i", np.asarray(p, float) - a, d) / np.where(dd > 0, dd, 1.0), 0.0, 1.0)
-    return float(np.min(np.linalg.norm(a + s[:, None] * d - p, axis=1)))
+    d = poly[_next(len(poly))] - a
+    dd = _dot_rows(d, d)
+    s = np.clip(_dot_rows(np.asarray(p, float) - a, d) / np.where(dd > 0, dd, 1.0), 0.0, 1.0)
+    return float(np.min(_norm_rows(a + s[:, None] * d - p)))
 
 
 def closing_speed(p: np.ndarray, poly: np.ndarray, vel: np.ndarray) -> float:
@@ -209,16 +244,17 @@ def closing_speed(p: np.ndarray, poly: np.ndarray, vel: np.ndarray) -> float:
     p = np.asarray(p, float)
     if len(poly) >= 3 and inside_convex(p, poly):
         return math.inf
-    a, d = poly, np.roll(poly, -1, axis=0) - poly
-    dd = np.einsum("ij,ij->i", d, d)
-    s = np.clip(np.einsum("ij,ij->i", p - a, d) / np.where(dd > 0, dd, 1.0), 0.0, 1.0)
+    nx = _next(len(poly))
+    a, d = poly, poly[nx] - poly
+    dd = _dot_rows(d, d)
+    s = np.clip(_dot_rows(p - a, d) / np.where(dd > 0, dd, 1.0), 0.0, 1.0)
     near = a + s[:, None] * d
-    i = int(np.argmin(np.linalg.norm(near - p, axis=1)))
+    i = int(np.argmin(_norm_rows(near - p)))
     r = p - near[i]
-    n = float(np.linalg.norm(r))
+    n = math.sqrt(float(r.dot(r)))                 # np.linalg.norm's operations
     if n < 1e-12:
         return math.inf
-    v = (1.0 - s[i]) * vel[i] + s[i] * np.roll(vel, -1, axis=0)[i]
+    v = (1.0 - s[i]) * vel[i] + s[i] * vel[nx[i]]
     return float(v @ r / n)
 
 
@@ -226,18 +262,20 @@ def segment_crosses_polygon(p0: np.ndarray, p1: np.ndarray, poly: np.ndarray) ->
     """Whether the straight image path p0 → p1 passes through the convex polygon's interior
     (S_O exit, Sec. 5.4.4): Cyrus-Beck clipping of the segment against the edges."""
     poly = np.asarray(poly, float)
-    q = np.roll(poly, -1, axis=0)
+    q = poly[_next(len(poly))]
     e = q - poly
     c = poly.mean(axis=0)
     # inward normals (either orientation)
-    nrm = np.column_stack([-e[:, 1], e[:, 0]])
-    flip = np.einsum("ij,ij->i", nrm, c - poly) < 0
+    nrm = np.empty_like(e)
+    nrm[:, 0] = -e[:, 1]
+    nrm[:, 1] = e[:, 0]
+    flip = _dot_rows(nrm, c - poly) < 0
     nrm[flip] *= -1.0
     d = np.asarray(p1, float) - np.asarray(p0, float)
-    num = np.einsum("ij,ij->i", nrm, np.asarray(p0, float) - poly)   # >= 0 inside that edge
+    num = _dot_rows(nrm, np.asarray(p0, float) - poly)   # >= 0 inside that edge
     den = nrm @ d
     lo, hi = 0.0, 1.0
-    for nu, de in zip(num, den):
+    for nu, de in zip(num.tolist(), den.tolist()):
         if abs(de) < 1e-12:
             if nu <= 0:
                 return False

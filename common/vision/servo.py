@@ -45,10 +45,30 @@ import numpy as np
 from .camera import PinholeCamera
 from .features import (camera_jacobian, clip_polygon, convex_hull, own_image_velocity, polygon_features,
                        tool_point_features, world_point_features)
-from .occlusion import EdgeRow, closing_speed, occlusion_rows, polygon_distance, segment_crosses_polygon
+from .occlusion import closing_speed, occlusion_row_block, polygon_distance, segment_crosses_polygon
 from .servo_fsm import STATE_TASKS, FsmInputs, FsmParams
 
 __all__ = ["ServoGains", "ServoInputs", "ServoOutput", "VisualServo"]
+
+
+def solve_servo_qp(H: np.ndarray, f: np.ndarray, G: np.ndarray | None, h: np.ndarray | None, lb: np.ndarray,
+                   ub: np.ndarray, solver: str) -> np.ndarray | None:
+    """``qpsolvers.solve_qp(H, f, G, h, lb=lb, ub=ub, solver=solver)``: min ½ q̇ᵀHq̇ + fᵀq̇,
+    G q̇ <= h, lb <= q̇ <= ub; None when not solved. ``"piqp"`` calls PIQP's dense solver
+    as qpsolvers does (the same setup, settings and status test: the same solution) without
+    its per-call checks and wrappers (about 100 us of a 14-variable QP)."""
+    if solver != "piqp":
+        from qpsolvers import solve_qp
+
+        return solve_qp(H, f, G, h, lb=lb, ub=ub, solver=solver)
+    import piqp
+
+    n = f.shape[0]
+    qp = piqp.DenseSolver()
+    qp.settings.verbose = False
+    qp.setup(H, f, np.zeros((0, n)), np.zeros((0,)), np.zeros((0, n)) if G is None else G, None,
+             np.zeros((0,)) if h is None else h, lb, ub)
+    return qp.result.x if qp.solve() == piqp.PIQP_SOLVED else None
 
 
 @dataclass(frozen=True)
@@ -151,8 +171,6 @@ class VisualServo:
         self.solver = solver
 
     def step(self, state: str, x: ServoInputs) -> ServoOutput:
-        from qpsolvers import solve_qp
-
         cam, g, p, n = self.cam, self.g, self.p, self.n
         noise = x.noise_px
         m = len(x.goal)
@@ -227,7 +245,7 @@ class VisualServo:
             for k in range(2):
                 G.append(-Pm[k]); h.append(g.k_fov * (pt[k] - lo[k])); kinds.append("fov")
                 G.append(Pm[k]); h.append(g.k_fov * (hi[k] - pt[k])); kinds.append("fov")
-        occ_rows: list[EdgeRow] = []
+        occ_blocks: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
         occ_dist = math.inf
         closing = -math.inf
         # S_O's exit terms (only its exit (5.39) reads them: computed in S_O alone)
@@ -248,9 +266,9 @@ class VisualServo:
                 if own is not None:
                     closing = max(closing, closing_speed(pt, poly, own))
                 if rows_on:
-                    occ_rows += occlusion_rows(pt, Pm, poly, Ppoly, x.qd, g.t_b, g.noise, g.rate_noise)
-        for r in occ_rows:
-            G.append(-r.A); h.append(-r.b); kinds.append("occ")
+                    occ_blocks.append(occlusion_row_block(pt, Pm, poly, Ppoly, x.qd, g.t_b, g.noise, g.rate_noise))
+        for A_o, b_o, _, _ in occ_blocks:   # A q̇ >= b as −A q̇ <= −b
+            G.extend(-A_o); h.extend((-b_o).tolist()); kinds.extend(["occ"] * len(b_o))
         lo_b, hi_b = x.occluder.min(axis=0), x.occluder.max(axis=0)
         for pt, J, d_min in ((x.o_c, x.J_c[:3], g.clearance_camera), (x.p_tool, x.J_tool, g.clearance_tool)):
             if not g.clearance or d_min <= 0:
@@ -265,7 +283,9 @@ class VisualServo:
         # behind the image plane has no projection: the silhouette would be unbounded);
         # Z = (P - o_c)·z_c, Ż = -z_c·v_c + (z_c × (P - o_c))·ω_c
         zc = x.R_c[:, 2]
-        for P in x.occluder if g.clearance else ():
+        # corners clearly deeper than the band (by far more than rounding) need no exact test
+        near_front = ((x.occluder - x.o_c) @ zc <= g.z_front + 0.1 + 1e-6).nonzero()[0] if g.clearance else ()
+        for P in x.occluder[near_front] if g.clearance else ():
             r = P - x.o_c
             Z = float(r @ zc)
             if Z > g.z_front + 0.1 or float(np.linalg.norm(r - Z * zc)) > g.front_radius:
@@ -279,10 +299,10 @@ class VisualServo:
         if Gm is not None:
             # unit rows: the same feasible set, but the occlusion rows of a silhouette vertex
             # near the camera plane reach 1e10 and the interior-point solver then fails
-            nrm = np.linalg.norm(Gm, axis=1)
+            nrm = np.sqrt(np.add.reduce(Gm * Gm, axis=1))   # np.linalg.norm(Gm, axis=1)'s operations
             nrm[nrm < 1e-12] = 1.0
             Gm, hm = Gm / nrm[:, None], hm / nrm
-        sol = solve_qp(H, f, Gm, hm, lb=lb, ub=np.maximum(ub, lb), solver=self.solver)
+        sol = solve_servo_qp(H, f, Gm, hm, lb, np.maximum(ub, lb), self.solver)
         status = "ok"
         if sol is None and Gm is not None:
             # infeasible (rows that conflict: FoV, occlusion, clearance near the occluder):
@@ -296,14 +316,15 @@ class VisualServo:
         min_occ = math.inf
         if Gm is not None:
             slack = hm - Gm @ sol
-            scale = 1.0 + np.abs(hm) + np.linalg.norm(Gm, axis=1) * (1.0 + np.linalg.norm(sol))
+            scale = 1.0 + np.abs(hm) + np.sqrt(np.add.reduce(Gm * Gm, axis=1)) * (1.0 + math.sqrt(float(sol.dot(sol))))
             binding = slack <= 1e-6 * scale
             kinds_a = np.array(kinds)
             bound = tuple(sorted(set(kinds_a[binding].tolist())))
             occ_active = bool(np.any(binding & (kinds_a == "occ")))
             fov_active = bool(np.any(binding & (kinds_a == "fov")))
-            if occ_rows:
-                min_occ = float(min(r.value for r in occ_rows))
+            values = [blk[3] for blk in occ_blocks if len(blk[3])]
+            if values:
+                min_occ = min(float(v.min()) for v in values)
         clear = not occ_in_view or not segment_crosses_polygon(p_t, c_g, poly)
         # the occluder's own image speed (its silhouette's fastest corner, camera still):
         # ṗ_i = −L_v,i R_cᵀ V_i
@@ -323,8 +344,6 @@ class VisualServo:
     def _relaxed(self, H: np.ndarray, f: np.ndarray, G: np.ndarray, h: np.ndarray, lb: np.ndarray,
                  ub: np.ndarray, kinds: list[str]) -> np.ndarray | None:
         """min ½ q̇ᵀHq̇ + fᵀq̇ + ½ Σ w_k s_k² s.t. G q̇ − s <= h, s >= 0, lb <= q̇ <= ub."""
-        from qpsolvers import solve_qp
-
         n, m = len(f), len(h)
         w = np.array([self.SLACK_WEIGHT[k] for k in kinds])
         Ha = np.zeros((n + m, n + m))
@@ -334,7 +353,7 @@ class VisualServo:
         Ga = np.hstack([G, -np.eye(m)])
         la = np.concatenate([lb, np.zeros(m)])
         ua = np.concatenate([ub, np.full(m, 1e9)])
-        sol = solve_qp(Ha, fa, Ga, h, lb=la, ub=ua, solver=self.solver)
+        sol = solve_servo_qp(Ha, fa, Ga, h, la, ua, self.solver)
         return None if sol is None else np.asarray(sol[:n], float)
 
     def _tool(self, x: ServoInputs) -> tuple[np.ndarray, np.ndarray]:
