@@ -82,23 +82,25 @@ def own_image_velocity(cam: PinholeCamera, R: np.ndarray, o: np.ndarray, P_w: np
 
 
 def world_point_features(cam: PinholeCamera, R: np.ndarray, o: np.ndarray, J_c: np.ndarray,
-                         P_w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Pixels (m, 2), ``P_c = L J_c^c`` (m, 2, n) (5.2) and depths (m,) of world points (m, 3)."""
+                         P_w: np.ndarray, J_cc: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pixels (m, 2), ``P_c = L J_c^c`` (m, 2, n) (5.2) and depths (m,) of world points (m, 3)
+    (``J_cc``: :func:`camera_jacobian` of ``R, J_c`` if the caller has it)."""
     P_c = (np.atleast_2d(P_w) - o) @ R
     L = pixel_interaction(cam, P_c)
-    return cam.project(P_c), L @ camera_jacobian(R, J_c), P_c[:, 2].copy()
+    return cam.project(P_c), L @ (camera_jacobian(R, J_c) if J_cc is None else J_cc), P_c[:, 2].copy()
 
 
 def tool_point_features(cam: PinholeCamera, R: np.ndarray, o: np.ndarray, J_c: np.ndarray, P_t: np.ndarray,
-                        J_t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+                        J_t: np.ndarray, J_cc: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
     """The tool point of (5.3): pixel p_t (2,), P_c,t (2, n_c), P_t,t (2, n_t), depth.
 
     ``J_t`` (3, n_t) is the tool point's world translational Jacobian in the
-    teleoperated arm's joints; ``ṗ_t = P_c,t q̇_c + P_t,t q̇_t``.
+    teleoperated arm's joints; ``ṗ_t = P_c,t q̇_c + P_t,t q̇_t`` (``J_cc``: as in
+    :func:`world_point_features`).
     """
     P_c = (np.asarray(P_t, float) - o) @ R
     L = pixel_interaction(cam, P_c)[0]
-    P_ct = L @ camera_jacobian(R, J_c)
+    P_ct = L @ (camera_jacobian(R, J_c) if J_cc is None else J_cc)
     P_tt = L[:, :3] @ (-R.T @ J_t)
     return cam.project(P_c)[0], P_ct, P_tt, float(P_c[2])
 
@@ -153,11 +155,12 @@ def polygon_features(p: np.ndarray, P: np.ndarray) -> tuple[float, np.ndarray, n
 
 def convex_hull(p: np.ndarray) -> np.ndarray:
     """Indices of the convex hull of points (m, 2), counter-clockwise (monotone chain)."""
-    p = np.asarray(p, float)
-    order = sorted(range(len(p)), key=lambda i: (p[i, 0], p[i, 1]))
+    pts = np.asarray(p, float).tolist()           # Python floats: the same IEEE arithmetic, faster
+    order = sorted(range(len(pts)), key=lambda i: (pts[i][0], pts[i][1]))
 
     def turn(o: int, a: int, b: int) -> float:
-        return float((p[a, 0] - p[o, 0]) * (p[b, 1] - p[o, 1]) - (p[a, 1] - p[o, 1]) * (p[b, 0] - p[o, 0]))
+        po, pa, pb = pts[o], pts[a], pts[b]
+        return (pa[0] - po[0]) * (pb[1] - po[1]) - (pa[1] - po[1]) * (pb[0] - po[0])
 
     lower: list[int] = []
     for i in order:
@@ -181,6 +184,11 @@ def clip_polygon(p: np.ndarray, P: np.ndarray, lo: tuple[float, float],
     This is what a camera measures of the occluder: its area and centroid in the image
     (a silhouette reaching past the image, or nearly through the camera plane, otherwise
     has a huge, meaningless area). Returns (k, 2), (k, 2, n); k = 0 if nothing is inside."""
+    p_arr = np.asarray(p, float)
+    if len(p_arr) >= 3 and p_arr.ndim == 2 and bool(
+            (p_arr[:, 0] >= lo[0]).all() and (p_arr[:, 0] <= hi[0]).all()
+            and (p_arr[:, 1] >= lo[1]).all() and (p_arr[:, 1] <= hi[1]).all()):
+        return p_arr.copy(), np.array(P, float)   # all inside: every pass keeps every vertex, in order
     pts = [np.asarray(v, float) for v in p]
     jac = [np.asarray(J, float) for J in P]
     for k, c, keep_above in ((0, lo[0], True), (0, hi[0], False), (1, lo[1], True), (1, hi[1], False)):

@@ -174,9 +174,10 @@ class VisualServo:
         cam, g, p, n = self.cam, self.g, self.p, self.n
         noise = x.noise_px
         m = len(x.goal)
-        p_t, P_t = self._tool(x)
-        pg_v, Pg_v, Zg = world_point_features(cam, x.R_c, x.o_c, x.J_c, x.goal)
-        po_v, Po_v, Zo = world_point_features(cam, x.R_c, x.o_c, x.J_c, x.occluder)
+        Jcc = camera_jacobian(x.R_c, x.J_c)
+        p_t, P_t = self._tool(x, Jcc)
+        pg_v, Pg_v, Zg = world_point_features(cam, x.R_c, x.o_c, x.J_c, x.goal, Jcc)
+        po_v, Po_v, Zo = world_point_features(cam, x.R_c, x.o_c, x.J_c, x.occluder, Jcc)
         if noise is not None:
             p_t = p_t + noise[0]
             pg_v = pg_v + noise[1:1 + m]
@@ -199,7 +200,6 @@ class VisualServo:
         a_o, c_o, Pa_o, Pc_o = polygon_features(cp, cP) if len(cp) else polygon_features(poly, Ppoly)
         if not len(cp) or not occ_in_view:
             a_o, Pa_o = 0.0, np.zeros_like(Pa_o)
-        Jcc = camera_jacobian(x.R_c, x.J_c)
         tasks: list[tuple[np.ndarray, np.ndarray, float]] = []
         names = STATE_TASKS[state]["cost"]
         kf = g.k_feature
@@ -248,12 +248,8 @@ class VisualServo:
         occ_blocks: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
         occ_dist = math.inf
         closing = -math.inf
-        # S_O's exit terms (only its exit (5.39) reads them: computed in S_O alone)
-        exit_terms = state == "S_O"
-        # the occluder's own image velocity (its silhouette's corners, camera still): ṗ_i = −L_v,i R_cᵀ V_i
-        own = None
-        if exit_terms and x.occluder_velocity is not None and occ_in_view:
-            own = own_image_velocity(cam, x.R_c, x.o_c, x.occluder[ho], np.asarray(x.occluder_velocity, float)[ho])
+        # the points the occluder lies in front of (its rows, and S_O's exit terms)
+        behind_pts: list[np.ndarray] = []
         if occ_in_view:
             z_occ = float(Zo[front].min())
             z_t = float((x.p_tool - x.o_c) @ x.R_c[:, 2])
@@ -261,10 +257,7 @@ class VisualServo:
             for pt, Pm, behind in ((p_t, P_t, z_occ < z_t), (c_g, Pc_g, z_occ < float(Zg.mean()))):
                 if not behind:
                     continue
-                if exit_terms:
-                    occ_dist = min(occ_dist, polygon_distance(pt, poly))
-                if own is not None:
-                    closing = max(closing, closing_speed(pt, poly, own))
+                behind_pts.append(pt)
                 if rows_on:
                     occ_blocks.append(occlusion_row_block(pt, Pm, poly, Ppoly, x.qd, g.t_b, g.noise, g.rate_noise))
         for A_o, b_o, _, _ in occ_blocks:   # A q̇ >= b as −A q̇ <= −b
@@ -326,9 +319,20 @@ class VisualServo:
             if values:
                 min_occ = min(float(v.min()) for v in values)
         clear = not occ_in_view or not segment_crosses_polygon(p_t, c_g, poly)
-        # the occluder's own image speed (its silhouette's fastest corner, camera still):
-        # ṗ_i = −L_v,i R_cᵀ V_i
-        v_own = 0.0 if own is None else float(np.linalg.norm(own, axis=1).max())
+        # S_O's exit terms: only its exit (5.39) reads them, and only once the rest of it
+        # holds (FsmInputs, ServoFsm.exit_ready), so they are computed in S_O then alone
+        v_own = 0.0
+        if state == "S_O" and clear and a_o < p.a_o_thr and not occ_active:
+            own = None
+            if x.occluder_velocity is not None and occ_in_view:
+                # the occluder's own image velocity (its silhouette's corners, camera still):
+                # ṗ_i = −L_v,i R_cᵀ V_i; v_own its fastest corner's speed
+                own = own_image_velocity(cam, x.R_c, x.o_c, x.occluder[ho], np.asarray(x.occluder_velocity, float)[ho])
+                v_own = float(np.linalg.norm(own, axis=1).max())
+            for pt in behind_pts:
+                occ_dist = min(occ_dist, polygon_distance(pt, poly))
+                if own is not None:
+                    closing = max(closing, closing_speed(pt, poly, own))
         fin = FsmInputs(e_t=float(np.linalg.norm(e_t)), e_g_com=float(np.linalg.norm(e_g)), a_g=float(a_g),
                         a_o=float(a_o), fov_active=fov_active, occlusion_active=occ_active, path_clear=clear,
                         occluder_distance=occ_dist, exit_distance=g.noise + g.t_b * (g.rate_noise + v_own),
@@ -356,6 +360,6 @@ class VisualServo:
         sol = solve_servo_qp(Ha, fa, Ga, h, la, ua, self.solver)
         return None if sol is None else np.asarray(sol[:n], float)
 
-    def _tool(self, x: ServoInputs) -> tuple[np.ndarray, np.ndarray]:
-        p_t, P_ct, P_tt, _ = tool_point_features(self.cam, x.R_c, x.o_c, x.J_c, x.p_tool, x.J_tool)
+    def _tool(self, x: ServoInputs, J_cc: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        p_t, P_ct, P_tt, _ = tool_point_features(self.cam, x.R_c, x.o_c, x.J_c, x.p_tool, x.J_tool, J_cc)
         return p_t, P_ct + P_tt

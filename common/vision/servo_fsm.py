@@ -83,8 +83,9 @@ class FsmInputs:
     occlusion_active: bool    # an occlusion row binds
     path_clear: bool          # a straight image path p_t → p_g misses the occluder
     #: image distance [px] from p_t and p_g,com (those the occluder is in front of) to its
-    #: silhouette, the smaller; inf when none is (VisualServo fills it, and occluder_closing,
-    #: in S_O only: only its exit reads them)
+    #: silhouette, the smaller; inf when none is (VisualServo fills it, occluder_closing and
+    #: exit_distance's v_o in S_O only, and there only on ticks where the rest of (5.39)
+    #: holds: only its exit reads them, after the other conditions)
     occluder_distance: float = float("inf")
     #: ρ_p + t_b (ρ_v + v_o) [px]: within it the robust row (5.19) of a point held still in
     #: the image (S_A's regulation) binds on the bounded error and the occluder's own
