@@ -45,7 +45,7 @@ def main() -> None:
     def camera_frame(self: DualArmSlave, t: float) -> tuple[bool, bool]:
         seen = measured(self, t)
         sc = self.scene
-        k = sc.kinematics(sc.q, sc.v)
+        k = sc.kinematics(sc.q)
         R, o = k["R_c"], k["o_c"]
         Pe = (self._boxes[1] - o) @ R
         Pt = (self.occluder.vertices(sc.occluder_center) - o) @ R

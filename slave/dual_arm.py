@@ -272,7 +272,7 @@ class DualArmSlave(SlaveStation):
         self.fsm = ServoFsm()
         self.q0 = q0
         self.rng = np.random.default_rng(scenario.scenario.seed * 31 + 7)
-        k = self.scene.kinematics(q0, np.zeros(14))
+        k = self.scene.kinematics(q0)
         self.R0 = k["R_c"]
         P = (k["p_tool"] - k["o_c"]) @ k["R_c"]
         self.p_t_ref, self.p_g_ref = quadrant_references(self.cam.project(P)[0], w, h)
@@ -488,7 +488,7 @@ class DualArmSlave(SlaveStation):
                 self._slot += 1
             if self.worker is not None:
                 self._use_latest()
-        k = self.scene.kinematics(self.scene.q_ref, self.qd)
+        k = self.scene.kinematics(self.scene.q_ref)
         tele = self.fsm.state != "S_S"
         if self.trackers is not None:
             goal_v, occ_v = self._boxes
@@ -570,7 +570,7 @@ class DualArmSlave(SlaveStation):
         # second S_O at 5.91 s, as the tool passed the occluder, without it)
         H = self.fsm.params.exit_dwell
         q2 = x.q + H * o2.qd
-        k2 = self.scene.kinematics(q2, o2.qd)
+        k2 = self.scene.kinematics(q2)
         occ2 = x.occluder if x.occluder_velocity is None else x.occluder + H * np.asarray(x.occluder_velocity)
         x2 = replace(x, R_c=k2["R_c"], o_c=k2["o_c"], J_c=k2["J_c"], p_tool=k2["p_tool"], J_tool=k2["J_tool"],
                      q=q2, qd=o2.qd, occluder=occ2, v_tele=k2["R_c"] @ self.v_m_c)
@@ -586,7 +586,7 @@ class DualArmSlave(SlaveStation):
 
         assert self.trackers is not None
         sc = self.scene
-        k = sc.kinematics(sc.q, sc.v)
+        k = sc.kinematics(sc.q)
         hsv = cv2.cvtColor(sc.render(), cv2.COLOR_RGB2HSV)
         self.frame = self._slot
         self.frame_t = t
@@ -598,7 +598,7 @@ class DualArmSlave(SlaveStation):
         """Real time: hands this frame instant's plant snapshot to the vision worker."""
         assert self.worker is not None
         sc = self.scene
-        k = sc.kinematics(sc.q, sc.v)
+        k = sc.kinematics(sc.q)
         d = sc.plant.data
         self.worker.submit(self._slot, t, np.asarray(d.qpos), np.asarray(d.mocap_pos), k["R_c"], k["o_c"])
 
@@ -729,7 +729,7 @@ class DualArmSlave(SlaveStation):
 
     def _measure(self) -> None:
         sc = self.scene
-        k = sc.kinematics(sc.q, sc.v)
+        k = sc.kinematics(sc.q)
         self._kin = k
         out = self._last
         goal_top = self.goal.top()

@@ -133,7 +133,7 @@ def test_camera_roll_rotates_the_image():
 
     def tool_pixel(roll):
         s = DualArmSlave(load_scenario(SCEN, [f"slave.options.camera_roll={roll}"]))
-        k = s.scene.kinematics(s.scene.q, s.scene.v)
+        k = s.scene.kinematics(s.scene.q)
         return s.cam.project((s.goal.vertices() - k["o_c"]) @ k["R_c"]), s.p_t_ref
 
     p0, ref0 = tool_pixel(0.0)

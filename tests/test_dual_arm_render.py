@@ -48,7 +48,7 @@ from teleop.common.vision.pnp import GOAL_HUE, OCCLUDER_HUE, BoxTracker
 import cv2
 s = DualArmSlave(load_scenario("{SCEN}", ['slave.options.camera.mode="render"']))
 sc = s.scene
-k = sc.kinematics(sc.q, sc.v)
+k = sc.kinematics(sc.q)
 R, o = k["R_c"], k["o_c"]
 ray = R @ np.array([(200 - 320) / 500, (300 - 240) / 500, 1.0])
 c_occ = o + ray * (0.14 - o[2]) / ray[2]

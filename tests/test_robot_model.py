@@ -127,6 +127,28 @@ def test_snapshot_is_read_only_and_survives_later_compute(panda: RobotModel) -> 
     assert isinstance(k1, Kinematics) and "panda" in repr(k1)
 
 
+def test_frame_pose_jacobian_is_compute_without_dynamics(robot: RobotModel) -> None:
+    """The kinematics-only path (the dual-arm scene's) gives compute()'s bits, for the
+    ee, an extra and a not-precomputed frame, and leaves compute()'s snapshot alone."""
+    frames = [robot.ee_frame, *robot.extra_frames, "panda_link3" if robot.nq == 7 else "link1"]
+    for q, v in _states(robot, 11, 5):
+        k = robot.compute(q, v)
+        for f in frames:
+            R, p, J = robot.frame_pose_jacobian(q, f)
+            np.testing.assert_array_equal(R, k.pose(f)[0])
+            np.testing.assert_array_equal(p, k.pose(f)[1])
+            np.testing.assert_array_equal(J, k.jacobian(f))
+    # a frame k first computes after a frame_pose_jacobian at another q is still k's state's
+    lazy = "panda_link5" if robot.nq == 7 else "link1"
+    k = robot.compute(q, v)
+    robot.frame_pose_jacobian(_states(robot, 12, 1)[0][0], lazy)
+    np.testing.assert_array_equal(k.jacobian(lazy), robot.frame_pose_jacobian(q, lazy)[2])
+    with pytest.raises(ModelError, match="nope"):
+        robot.frame_pose_jacobian(q, "nope")
+    with pytest.raises(ModelError, match="q"):
+        robot.frame_pose_jacobian(np.full(robot.nq, np.nan), robot.ee_frame)
+
+
 # -------------------------------------------------------------------- dynamics
 def test_mass_matrix_symmetric_positive_definite(robot: RobotModel) -> None:
     for q, v in _states(robot, 6):

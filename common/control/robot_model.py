@@ -217,12 +217,14 @@ class RobotModel:
         self._model = model
         self._data = model.createData()
         self._scratch = model.createData()
+        self._kin_data = model.createData()  # frame_pose_jacobian's
         self._stamp = 0
         self.name: str = model.name
         self.ee_frame: str = ee_frame
         self.extra_frames: tuple[str, ...] = tuple(frames[1:])
         self._frame_ids = {f: model.getFrameId(f) for f in frames}
         self._frame_items = tuple(self._frame_ids.items())
+        self._kin_fids: dict[str, int] = {}
         self._lower = np.tril(np.ones((model.nv, model.nv), dtype=bool), -1)
         self.nq: int = model.nq
         self.nv: int = model.nv
@@ -417,6 +419,30 @@ class RobotModel:
             pin.computeJointJacobians(self._model, data, q)
             pin.forwardKinematics(self._model, data, q, v, np.zeros(self.nv))
         return self._read_frame(data, fid, v)
+
+    def frame_pose_jacobian(self, q: np.ndarray, frame: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Kinematics alone, for a position-controlled arm: the frame's rotation (3, 3),
+        position (3,) and LOCAL_WORLD_ALIGNED Jacobian (6, nv) at ``q``, as
+        :meth:`compute` gives them (the same bits: pinocchio's ``computeJointJacobians``
+        runs the forward pass that ``computeAllTerms`` runs) without the dynamics terms
+        (M, h, g, J̇q̇), about 7 us against 28 us on the Panda. Its own ``pin.Data``:
+        :meth:`compute`'s snapshot is left as it was.
+
+        Raises:
+            ModelError: wrong shape, non-finite value, or a frame not in the model.
+        """
+        q = _vector(q, self.nq, "q")
+        fid = self._kin_fids.get(frame)
+        if fid is None:
+            if not self._model.existFrame(frame):
+                known = [fr.name for fr in self._model.frames]
+                raise ModelError(f"frame {frame!r} not in model {self.name!r}; frames: {known}")
+            fid = self._kin_fids[frame] = self._model.getFrameId(frame)
+        model, data = self._model, self._kin_data
+        pin.computeJointJacobians(model, data, q)
+        oMf = pin.updateFramePlacement(model, data, fid)
+        J = pin.getFrameJacobian(model, data, fid, _LWA)  # a fresh array
+        return np.array(oMf.rotation), np.array(oMf.translation), J
 
     def forward_dynamics(self, q: np.ndarray, v: np.ndarray, tau: np.ndarray) -> np.ndarray:
         """Joint accelerations q̈ = M⁻¹ (tau − h) by ABA, shape (nv,) [rad/s²].

@@ -150,16 +150,15 @@ class DualArmScene:
     def v(self) -> np.ndarray:
         return np.asarray(self.plant.v, float)
 
-    def kinematics(self, q: np.ndarray, v: np.ndarray) -> dict[str, np.ndarray]:
-        """Camera pose and Jacobian (6, 14), tool point and Jacobian (3, 14), world frame."""
-        kc = self.robot.compute(q[:7], v[:7])
-        kt = self.robot.compute(q[7:], v[7:])
-        Rc, oc = kc.pose(self.camera_frame)
-        _, pt = kt.pose(TCP)
+    def kinematics(self, q: np.ndarray) -> dict[str, np.ndarray]:
+        """Camera pose and Jacobian (6, 14), tool point and Jacobian (3, 14), world frame, at
+        the 14 joint positions ``q`` (positions only: the arms are position-controlled)."""
+        Rc, oc, Jc = self.robot.frame_pose_jacobian(q[:7], self.camera_frame)
+        _, pt, Jt = self.robot.frame_pose_jacobian(q[7:], TCP)
         J_c = np.zeros((6, 14))
-        J_c[:, :7] = kc.jacobian(self.camera_frame)
+        J_c[:, :7] = Jc
         J_t = np.zeros((3, 14))
-        J_t[:, 7:] = kt.jacobian(TCP)[:3]
+        J_t[:, 7:] = Jt[:3]
         return {"R_c": np.array(Rc) @ self.R_mount, "o_c": np.array(oc) + self.bases[0], "J_c": J_c,
                 "p_tool": np.array(pt) + self.bases[1], "J_tool": J_t}
 
