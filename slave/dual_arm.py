@@ -441,25 +441,34 @@ class DualArmSlave(SlaveStation):
         lo, hi = occ.min(axis=0)[:2] - margin, occ.max(axis=0)[:2] + margin
         top = float(occ[:, 2].max()) + margin
 
-        def crosses(a: np.ndarray, b: np.ndarray) -> bool:
-            seg = a[None, :2] + _SAMPLES * (b[:2] - a[:2])[None, :]
-            return bool(np.any(np.all((seg > lo) & (seg < hi), axis=1)))
+        def crosses(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+            # segments a[i] -> b[i] (k, 2), each sampled at _SAMPLES: does one sample lie inside?
+            seg = a[:, None, :] + _SAMPLES[None] * (b - a)[:, None, :]
+            return np.any(np.all((seg > lo) & (seg < hi), axis=2), axis=1)
 
-        if tool[2] >= top or not crosses(tool, goal):
+        t2, g2 = tool[:2], goal[:2]
+        if tool[2] >= top or not crosses(t2[None], g2[None])[0]:
             return None
         m = 0.2 * margin
         corners = [np.array([x, y]) for x, y in ((lo[0] - m, lo[1] - m), (hi[0] + m, lo[1] - m),
                                                   (hi[0] + m, hi[1] + m), (lo[0] - m, hi[1] + m))]
-        t2, g2 = tool[:2], goal[:2]
+        C = np.array(corners)
+        blocked = crosses(np.repeat(t2[None], 4, axis=0), C)  # tool -> corner i
+        to_goal = crosses(C, np.repeat(g2[None], 4, axis=0))  # corner i -> goal
+        d_t = [float(np.linalg.norm(c - t2)) for c in corners]
+        d_g = [float(np.linalg.norm(g2 - c)) for c in corners]
         best, first = np.inf, None
         for i, c in enumerate(corners):
-            if np.linalg.norm(c - t2) < 0.01 or crosses(tool, np.append(c, 0)):
+            if d_t[i] < 0.01 or blocked[i]:
                 continue
-            for path in ([c], [c, corners[(i + 1) % 4]], [c, corners[(i - 1) % 4]]):
-                if crosses(np.append(path[-1], 0), goal):
+            for path in ((i,), (i, (i + 1) % 4), (i, (i - 1) % 4)):
+                if to_goal[path[-1]]:
                     continue
-                pts = [t2, *path, g2]
-                L = sum(float(np.linalg.norm(b - a)) for a, b in zip(pts[:-1], pts[1:]))
+                # the way's length in the order t2, corners, g2 (the sum's order kept)
+                L = 0 + d_t[i]
+                if len(path) == 2:
+                    L += float(np.linalg.norm(corners[path[1]] - c))
+                L += d_g[path[-1]]
                 if L < best:
                     best, first = L, c
         if first is None:

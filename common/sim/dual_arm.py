@@ -21,6 +21,7 @@ the point.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -39,10 +40,16 @@ class Box:
     center: tuple[float, float, float]
     size: tuple[float, float, float]
 
-    def vertices(self, center: np.ndarray | None = None) -> np.ndarray:
-        c = np.asarray(self.center if center is None else center, float)
+    @cached_property
+    def _offsets(self) -> np.ndarray:
+        """The eight corners' offsets from the centre, (8, 3), in :meth:`vertices`' order."""
         h = 0.5 * np.asarray(self.size, float)
-        return np.array([c + h * np.array([sx, sy, sz]) for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
+        return np.array([h * np.array([sx, sy, sz]) for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
+
+    def vertices(self, center: np.ndarray | None = None) -> np.ndarray:
+        """The eight corners (8, 3) [m], about ``center`` (default: the box's own); a new array."""
+        c = np.asarray(self.center if center is None else center, float)
+        return c + self._offsets
 
     def top(self, center: np.ndarray | None = None) -> np.ndarray:
         """Centre of the top face (what a camera above sees of the goal)."""
