@@ -122,8 +122,10 @@ SHUTDOWN_GRACE_S = 20.0
 
 
 def run_pair(scenario_path: str | None, overrides: list[str], out: Path, *, timeout_s: float,
-             quiet: bool = True, live: dict[str, str] | None = None) -> tuple[int, int, str]:
-    """Starts slave and master processes and waits for both.
+             quiet: bool = True, live: dict[str, str] | None = None,
+             env: dict[str, str] | None = None) -> tuple[int, int, str]:
+    """Starts slave and master processes and waits for both (``env``: variables set for
+    them on top of this process's environment).
 
     SIGINT or SIGTERM to this process is passed once to both stations (each in its own
     session, so a terminal's Ctrl-C reaches them only through here): each closes its
@@ -143,7 +145,7 @@ def run_pair(scenario_path: str | None, overrides: list[str], out: Path, *, time
     for o in overrides:
         common += ["--set", o]
     common += ["--out", str(out)] + (["--quiet"] if quiet else [])
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    env = dict(os.environ, PYTHONUNBUFFERED="1", **(env or {}))
     live = live or {}
     procs: dict[str, subprocess.Popen] = {}
     stop: list[tuple[int, float]] = []  # (signal, when)

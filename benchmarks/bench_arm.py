@@ -381,20 +381,11 @@ def bench_realtime(rate: int, seconds: float, floors: dict[str, dict[str, np.nda
         env["TELEOP_RT_PRIORITY"] = str(rt_priority)
     if pin:
         env.update(TELEOP_CPUS_MASTER="0", TELEOP_CPUS_SLAVE=str(min(1, (os.cpu_count() or 1) - 1)))
-    before = {k: os.environ.get(k) for k in env}
-    os.environ.update(env)
-    try:
-        rc_m, rc_s, text = run_pair(SCENARIO, ov, out_dir, timeout_s=seconds * 3 + 90)
-    finally:
-        for k, v in before.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
+    rc_m, rc_s, text = run_pair(SCENARIO, ov, out_dir, timeout_s=seconds * 3 + 90, env=env)
     load1 = os.getloadavg()[0]
     print(f"\nreal time, MPSMC kernel {kernel!r}, log writer {writer!r}, two processes over Zenoh, {rate} Hz, {seconds:g} s "
           f"(load average {load0:.2f} before, {load1:.2f} after; logs in {out_dir}"
-          f"{'; SCHED_FIFO %d' % rt_priority if rt_priority is not None else ''}"
+          f"{'' if rt_priority is None else ('; SCHED_FIFO %d' % rt_priority if rt_priority else '; normal scheduling')}"
           f"{'; master loop on CPU 0, slave loop on CPU 1' if pin else ''}):")
     if rc_m or rc_s:
         print(f"  stations failed (master {rc_m}, slave {rc_s}):\n{text}")

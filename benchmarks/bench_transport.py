@@ -294,18 +294,9 @@ def realtime_phase(args: argparse.Namespace, tmp: Path, writer: str, targets: li
           'channel.slave_to_master.delay={kind="constant", d=0.05}', f'log.writer="{writer}"']
     out = Path(tempfile.mkdtemp(prefix=f"rt-{writer}-", dir=tmp))
     env = {"TELEOP_RT_PRIORITY": str(args.rt_priority)} if args.rt_priority is not None else {}
-    before = {k: os.environ.get(k) for k in env}
-    os.environ.update(env)
     load0 = os.getloadavg()[0]
-    try:
-        rc_m, rc_s, text = run_pair(None, ov + loopback_overrides(free_port(), f"teleop/bench-{uuid.uuid4().hex[:6]}"),
-                                    out, timeout_s=args.seconds * 3 + 60)
-    finally:
-        for k, v in before.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
+    rc_m, rc_s, text = run_pair(None, ov + loopback_overrides(free_port(), f"teleop/bench-{uuid.uuid4().hex[:6]}"),
+                                out, timeout_s=args.seconds * 3 + 60, env=env)
     assert rc_m == 0 and rc_s == 0, text
     fifo = "" if args.rt_priority is None else (f", SCHED_FIFO {args.rt_priority}" if args.rt_priority else ", normal scheduling")
     print(f"real time, log writer {writer!r}{fifo} (load average {load0:.2f} before, {os.getloadavg()[0]:.2f} after):")
