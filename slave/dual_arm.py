@@ -600,7 +600,8 @@ class DualArmSlave(SlaveStation):
         self.frame = self._slot
         self.frame_t = t
         seen = tuple(tr.update(hsv, k["R_c"], k["o_c"]) for tr in self.trackers)
-        self._new_measurement(t, (self.trackers[0].vertices(), self.trackers[1].vertices()), seen)  # type: ignore[arg-type]
+        self._new_measurement(t, (self.trackers[0].vertices(), self.trackers[1].vertices()), seen,  # type: ignore[arg-type]
+                              self.trackers[1].coarse)
         return self._seen
 
     def _submit_frame(self, t: float) -> None:
@@ -619,13 +620,18 @@ class DualArmSlave(SlaveStation):
             raise RuntimeError(f"dual_arm vision worker failed: {self.worker.error}")
         if m is not None and m.frame != self.frame:
             self.frame, self.frame_t = m.frame, m.t
-            self._new_measurement(m.t, (m.goal, m.occluder), (m.goal_seen, m.occluder_seen))
+            self._new_measurement(m.t, (m.goal, m.occluder), (m.goal_seen, m.occluder_seen), m.occluder_coarse)
 
-    def _new_measurement(self, t: float, boxes: tuple[np.ndarray, np.ndarray], seen: tuple[bool, bool]) -> None:
-        """Takes a frame's measurement (render mode), and filters the occluder's velocity."""
+    def _new_measurement(self, t: float, boxes: tuple[np.ndarray, np.ndarray], seen: tuple[bool, bool],
+                         coarse: bool = False) -> None:
+        """Takes a frame's measurement (render mode), and filters the occluder's velocity.
+        A one-corner re-acquisition (``coarse``: the box entering across an image corner)
+        gives the rows its silhouette but not the filter its centre: that centre is
+        centimetres off along the view (fed to the filter, the rate bound reached 750 px/s
+        as the occluder left the view in the moving-occluder run, and S_O lasted 5.4 s)."""
         self._boxes, self._seen = boxes, seen
         # the occluder's velocity estimate (its centre's fixes, alpha-beta filter, track module)
-        if seen[1]:
+        if seen[1] and not coarse:
             f = self._occ_filter
             if f.x is None or t - f.t > 2.5 * FRAME_PERIOD:
                 f.reset(t, boxes[1].mean(axis=0))       # a new track: the occluder (re-)entered the view

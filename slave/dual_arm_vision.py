@@ -38,6 +38,7 @@ class Measurement:
     occluder: np.ndarray          # (8, 3)
     goal_seen: bool
     occluder_seen: bool
+    occluder_coarse: bool = False  # a one-corner re-acquisition (BoxTracker.coarse)
 
 
 class VisionWorker:
@@ -158,7 +159,7 @@ def _serve(conn: Any, model: Any, image_size: tuple[int, int], trackers: tuple[A
             renderer.update_scene(data, camera="eye")
             hsv = cv2.cvtColor(renderer.render(), cv2.COLOR_RGB2HSV)
             seen = (g.update(hsv, R_c, o_c), o.update(hsv, R_c, o_c))
-            conn.send(("ok", Measurement(frame, t, g.vertices(), o.vertices(), *seen)))
+            conn.send(("ok", Measurement(frame, t, g.vertices(), o.vertices(), *seen, o.coarse)))
         except BaseException as e:  # noqa: BLE001 (reported to the control side)
             conn.send(("error", repr(e)))
             break

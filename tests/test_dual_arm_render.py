@@ -75,6 +75,58 @@ print(json.dumps(out))
 """
 
 
+#: a frame of a real-time moving-occluder run: the occluder entering across the image's
+#: corner (a blob of ~5000 px with one corner of its own), the tracker holding the pose it
+#: had when the box left the view (4 cm off)
+ONE_CORNER = f"""
+import json, numpy as np, cv2
+from teleop.common.runtime.scenario import load_scenario
+from teleop.slave.dual_arm import DualArmSlave
+from teleop.common.vision.pnp import OCCLUDER_HUE, ONE_CORNER_MIN_AREA, BoxTracker, estimate_pose, reacquire, segment
+s = DualArmSlave(load_scenario("deploy/scenarios/sec5_5_moving_occluder.toml", ['slave.options.camera.mode="render"']))
+sc = s.scene
+q = np.array([-0.061912, -1.714544, 1.293873, -1.968469, 0.496051, 1.528451, 1.674754,
+              -0.120918, 0.326523, -0.12012, -1.928271, -0.017265, 2.350485, 0.785398])
+sc.plant.data.qpos[:] = q
+c_true = np.array([0.41995, 0.2233, 0.14])
+sc.move_occluder(c_true)
+k = sc.kinematics(q)
+R, o = k["R_c"], k["o_c"]
+hsv = cv2.cvtColor(sc.render(), cv2.COLOR_RGB2HSV)
+held = np.array([0.405513, 0.261218, 0.123198])
+blob = []
+corners, cut = segment(hsv, OCCLUDER_HUE, mask_out=blob)
+tr = BoxTracker(s.cam, np.array(s.occluder.size), OCCLUDER_HUE, held)
+direct = estimate_pose(s.cam, tr.box, corners, R.T, R.T @ (held - o), cut=cut)
+seen = tr.update(hsv, R, o)
+coarse = tr.coarse
+
+def mask(vertices):
+    m = np.zeros(hsv.shape[:2], np.uint8)
+    P = (vertices - o) @ R
+    cv2.fillConvexPoly(m, cv2.convexHull(np.clip(s.cam.project(P), -1e4, 1e4).astype(np.int32)), 255)
+    return m > 0
+
+est, true = mask(tr.vertices()), mask(s.occluder.vertices(c_true))
+iou = float((est & true).sum() / (est | true).sum())
+held_iou = float((mask(s.occluder.vertices(held)) & true).sum() / (mask(s.occluder.vertices(held)) | true).sum())
+sliver = blob[0].copy()
+ys, xs = np.nonzero(sliver)
+keep = np.argsort(ys)[: int(ONE_CORNER_MIN_AREA) - 100]      # the blob's top rows only, under the minimum
+sliver[:] = 0
+sliver[ys[keep], xs[keep]] = 255
+small = reacquire(s.cam, tr.box, corners, sliver, R.T, t_co=R.T @ (held - o))
+moved = bool(np.linalg.norm(tr.c_w - held) > 0.01)
+# the box then out of view: it is held at the last full estimate (here the prior), not the coarse pose
+sc.move_occluder(c_true + np.array([0.0, 1.0, 0.0]))
+lost = not tr.update(cv2.cvtColor(sc.render(), cv2.COLOR_RGB2HSV), R, o)
+print(json.dumps({{"n_corners": int(len(corners)), "cut": bool(cut), "area": float((blob[0] > 0).sum()),
+                  "direct_failed": direct is None, "seen": bool(seen), "coarse": bool(coarse),
+                  "iou": iou, "held_iou": held_iou, "small_none": small is None, "moved": moved, "lost": lost,
+                  "held_again": bool(np.array_equal(tr.c_w, held))}}))
+"""
+
+
 def _run(script: str) -> dict:
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY", "MUJOCO_GL")}
     out = subprocess.run([sys.executable, "-c", script], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
@@ -93,6 +145,24 @@ def test_pnp_depths_match_the_true_depths():
     assert min(r["occluder"]["z"]) < 0.25 < max(r["goal"]["z"])    # two depth ranges
     assert r["lost"]["direct_failed"]                  # the nearest-corner matching alone loses it
     assert r["lost"]["seen"] and r["lost"]["rel_err"] < 0.025 and r["lost"]["c_err"] < 0.01, r["lost"]
+
+
+def test_a_box_entering_across_the_image_corner_is_found_from_one_corner():
+    """The blob is thousands of pixels but has one corner of its own (the rest lie on the
+    border): the held pose's matching fails, two-corner hypotheses cannot be made, and the
+    box stayed unmeasured until most of it was in view (real-time moving occluder: found
+    3 frames later than in lockstep, the tool then hidden). reacquire places each model
+    corner on the one measured at depths about the held one and keeps the best overlap
+    (scored on polygons: the blob's hull and each silhouette clipped to the image)."""
+    r = _run(ONE_CORNER)
+    assert r["n_corners"] == 1 and r["cut"] and r["area"] > 4000, r
+    assert r["direct_failed"], r
+    assert r["seen"] and r["coarse"], r
+    assert r["iou"] > 0.8 > r["held_iou"] + 0.2, r     # the estimate's silhouette is the box's, the held one is not
+    assert r["small_none"], r                           # a sliver under ONE_CORNER_MIN_AREA: left unmeasured
+    # the next frame is matched from the coarse pose; a box lost after it is held at the last
+    # full estimate (a coarse pose held out of view is off along the view by centimetres)
+    assert r["moved"] and r["lost"] and r["held_again"], r
 
 
 def test_nominal_reach_in_render_mode_is_occlusion_free():

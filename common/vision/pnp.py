@@ -14,7 +14,10 @@ corners (two for the translation alone) gives no measurement (the caller keeps i
 only the translation is estimated (the orientation kept, a linear least squares on
 (5.1)); a cut silhouette is first matched at four times the radius, a translation step
 taken, and matched again. A box lost that way is found again by :func:`reacquire`
-(hypotheses from two corners, scored by the overlap of silhouettes).
+(hypotheses from two corners, scored by the overlap of silhouettes; from one corner and
+depths about the held one where the box enters across an image corner, a blob of
+thousands of pixels with a single corner of its own: ``BoxTracker.coarse`` marks such a
+measurement, whose depth is centimetres off).
 """
 
 from __future__ import annotations
@@ -132,19 +135,77 @@ def _translation(cam: PinholeCamera, R_co: np.ndarray, obj: np.ndarray, img: np.
     return np.linalg.lstsq(np.array(rows), np.array(rhs), rcond=None)[0]
 
 
+#: depth factors tried by :func:`reacquire` from one corner (the held estimate's depth of
+#: that corner times these: the estimate held while the box was out of view is off by a
+#: few cm at 0.3-0.6 m, under 20 %)
+_ONE_CORNER_DEPTHS = np.linspace(0.8, 1.2, 9)
+#: the smallest blob [px] :func:`reacquire` fixes from one corner: a sliver along the border
+#: fits boxes of many depths equally (their silhouettes off the image then differ widely)
+ONE_CORNER_MIN_AREA = 2000.0
+
+
+def _iou(cam: PinholeCamera, P: np.ndarray, blob: np.ndarray, area: float, canvas: np.ndarray) -> float:
+    """Overlap (IoU) of the box's projected silhouette (camera-frame corners ``P``, clipped to
+    the image) with the blob mask."""
+    import cv2
+
+    pr = np.clip(cam.project(P), -1e4, 1e4)
+    canvas[:] = 0
+    cv2.fillConvexPoly(canvas, cv2.convexHull(pr.astype(np.int32)), 255)
+    inter = float(((canvas > 0) & (blob > 0)).sum())
+    union = area + float((canvas > 0).sum()) - inter
+    return inter / union if union > 0 else 0.0
+
+
 def reacquire(cam: PinholeCamera, box: ColourBox, corners_px: np.ndarray, blob: np.ndarray,
-              R_co: np.ndarray, min_iou: float = 0.8) -> np.ndarray | None:
+              R_co: np.ndarray, min_iou: float = 0.8, t_co: np.ndarray | None = None) -> np.ndarray | None:
     """The box's translation (orientation ``R_co`` kept) when the prediction is lost (e.g.
     it re-enters the image cut by the border): the two measured corners farthest apart
     against every ordered pair of model corners (56 hypotheses, :func:`_translation`), the
-    hypothesis whose projected silhouette best overlaps the blob (IoU >= ``min_iou``)."""
+    hypothesis whose projected silhouette best overlaps the blob (IoU >= ``min_iou``).
+
+    With one corner off the border (a box entering across an image corner: a blob of
+    thousands of pixels with a single corner of its own) the corner fixes the box up to
+    its depth: each model corner placed on it (5.1) at the held estimate ``t_co``'s depth
+    of that corner times :data:`_ONE_CORNER_DEPTHS` (72 hypotheses), scored the same way;
+    None without ``t_co`` or for a blob under :data:`ONE_CORNER_MIN_AREA`."""
     import cv2
 
     X = np.asarray(box.corners, float)
-    d = np.linalg.norm(corners_px[:, None] - corners_px[None], axis=2)
-    i, j = np.unravel_index(int(d.argmax()), d.shape)
     area = float((blob > 0).sum())
     best, best_t = min_iou, None
+    if len(corners_px) == 1:
+        if t_co is None or area < ONE_CORNER_MIN_AREA:
+            return None
+        # scored on polygons (the blob's hull against each silhouette clipped to the image:
+        # convex, cv2.intersectConvexConvex), not rasters: ~3 ms for the 72, not ~25
+        contours, _ = cv2.findContours(blob, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        blob_hull = cv2.convexHull(max(contours, key=cv2.contourArea)).reshape(-1, 2).astype(np.float32)
+        blob_area = float(cv2.contourArea(blob_hull))
+        H, W = blob.shape[:2]
+        frame = np.array([[0, 0], [W, 0], [W, H], [0, H]], np.float32)
+        ray = np.array([(corners_px[0, 0] - cam.ou) / cam.fu, (corners_px[0, 1] - cam.ov) / cam.fv, 1.0])
+        RX = X @ R_co.T
+        for a in range(8):
+            z_held = float(RX[a, 2] + t_co[2])
+            if z_held <= 1e-3:
+                continue
+            for s in _ONE_CORNER_DEPTHS:
+                t = s * z_held * ray - RX[a]
+                P = RX + t
+                if np.any(P[:, 2] <= 1e-3):
+                    continue
+                sil = cv2.convexHull(np.clip(cam.project(P), -1e4, 1e4).astype(np.float32)).reshape(-1, 2)
+                a_in, inside = cv2.intersectConvexConvex(sil, frame)
+                if a_in <= 0 or inside is None:
+                    continue
+                inter, _ = cv2.intersectConvexConvex(inside.reshape(-1, 2), blob_hull)
+                iou = inter / (blob_area + a_in - inter)
+                if iou > best:
+                    best, best_t = iou, t
+        return best_t
+    d = np.linalg.norm(corners_px[:, None] - corners_px[None], axis=2)
+    i, j = np.unravel_index(int(d.argmax()), d.shape)
     canvas = np.zeros_like(blob)
     for a in range(8):
         for b in range(8):
@@ -154,12 +215,7 @@ def reacquire(cam: PinholeCamera, box: ColourBox, corners_px: np.ndarray, blob: 
             P = X @ R_co.T + t
             if np.any(P[:, 2] <= 1e-3):
                 continue
-            pr = np.clip(cam.project(P), -1e4, 1e4)
-            canvas[:] = 0
-            cv2.fillConvexPoly(canvas, cv2.convexHull(pr.astype(np.int32)), 255)
-            inter = float(((canvas > 0) & (blob > 0)).sum())
-            union = area + float((canvas > 0).sum()) - inter
-            iou = inter / union if union > 0 else 0.0
+            iou = _iou(cam, P, blob, area, canvas)
             if iou > best:
                 best, best_t = iou, t
     return best_t
@@ -184,6 +240,14 @@ class BoxTracker:
         self.c_w = np.asarray(center, float).copy()
         #: whether the last frame measured the box
         self.seen = False
+        #: whether that measurement is a one-corner re-acquisition (:func:`reacquire`): its
+        #: silhouette overlaps the blob, its depth is coarse (centimetres off). The next
+        #: frame is matched from it (the held full estimate may be several cm off as the
+        #: box enters), but a box lost after coarse frames is held at the last full
+        #: estimate: a box leaving across an image corner, held at its last coarse pose, is
+        #: a phantom off its true place along the view
+        self.coarse = False
+        self._full: tuple[np.ndarray, np.ndarray] = (self.R_wo, self.c_w)
 
     def vertices(self) -> np.ndarray:
         """The box's corners (8, 3), world frame, at the last estimate."""
@@ -198,15 +262,22 @@ class BoxTracker:
         blob: list = []
         seg = segment(hsv, self.box.hue, mask_out=blob)
         est = None
+        prev_coarse, self.coarse = self.coarse, False
         if seg is not None:
             R_co = R_c.T @ self.R_wo
             est = estimate_pose(self.cam, self.box, seg[0], R_co, R_c.T @ (self.c_w - o_c), cut=seg[1])
-            if est is None and len(seg[0]) >= 2:
-                t = reacquire(self.cam, self.box, seg[0], blob[0], R_co)
+            if est is None and len(seg[0]) >= 1:
+                t = reacquire(self.cam, self.box, seg[0], blob[0], R_co, t_co=R_c.T @ (self.c_w - o_c))
                 if t is not None:
-                    est = estimate_pose(self.cam, self.box, seg[0], R_co, t, cut=seg[1]) or (R_co, t)
+                    refined = estimate_pose(self.cam, self.box, seg[0], R_co, t, cut=seg[1])
+                    self.coarse = refined is None and len(seg[0]) == 1
+                    est = refined or (R_co, t)
         self.seen = est is not None
         if est is not None:
             R_co, t_co = est
             self.R_wo, self.c_w = R_c @ R_co, R_c @ t_co + o_c
+            if not self.coarse:
+                self._full = (self.R_wo, self.c_w)
+        elif prev_coarse:
+            self.R_wo, self.c_w = self._full   # lost after coarse frames: the last full estimate
         return self.seen
