@@ -167,8 +167,9 @@ def reacquire(cam: PinholeCamera, box: ColourBox, corners_px: np.ndarray, blob: 
     With one corner off the border (a box entering across an image corner: a blob of
     thousands of pixels with a single corner of its own) the corner fixes the box up to
     its depth: each model corner placed on it (5.1) at the held estimate ``t_co``'s depth
-    of that corner times :data:`_ONE_CORNER_DEPTHS` (72 hypotheses), scored the same way;
-    None without ``t_co`` or for a blob under :data:`ONE_CORNER_MIN_AREA`."""
+    of that corner times :data:`_ONE_CORNER_DEPTHS` (72 hypotheses), scored by the overlap
+    of polygons (the blob's hull and each silhouette clipped to the image); None without
+    ``t_co`` or for a blob under :data:`ONE_CORNER_MIN_AREA`."""
     import cv2
 
     X = np.asarray(box.corners, float)
