@@ -8,7 +8,7 @@ then HSV segmentation + solvePnP of the goal and the occluder) and the ticks aga
 Last, the render mode in real time: ticks paced at 250 Hz on the wall clock, the vision
 in its worker process (``camera.worker``, the default on the real-time clock) against the
 same paced run with the vision on the control thread: the controller tick p50/p99, the
-ticks over the 4 ms period, frames done / skipped and the age of the measurement used.
+ticks over the 4 ms period, frames done / skipped / deferred and the age of the measurement used.
 
     .venv/bin/python benchmarks/bench_vision.py [--duration 8]     # EGL is chosen when headless
 """
@@ -109,7 +109,8 @@ def bench_realtime(duration: float, worker: bool) -> None:
     tk = np.array(tick[250:])  # after the first second (GL context, first frames)
     over = int((tk > s.dt).sum())
     where = "worker process" if worker else "control thread"
-    extra = (f", frames done {s.worker.done}, skipped (worker busy) {s.worker.skipped}" if s.worker is not None
+    extra = (f", frames done {s.worker.done}, skipped {s.frames_skipped}, ticks deferred (worker busy) "
+             f"{s.worker.deferred}" if s.worker is not None
              else f", frames {s.frame + 1}")
     print(f"real time, render mode, vision on the {where}: controller tick {_pct(tk)}, {over} of {tk.size} ticks "
           f"over the {s.dt * 1e3:.0f} ms period, {late} started a period late{extra}; "

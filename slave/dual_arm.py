@@ -291,6 +291,8 @@ class DualArmSlave(SlaveStation):
         self.frame, self.frame_t = -1, 0.0
         #: the next 20 Hz frame instant's index
         self._slot = 0
+        #: real time: frame instants passed without a capture (the worker busy throughout)
+        self.frames_skipped = 0
         self._gains0 = gains
         #: the quadrant S_O pushes the occluder to, and its reference [px] (_o_ref)
         self._o_quadrant: str | None = None
@@ -492,9 +494,13 @@ class DualArmSlave(SlaveStation):
             if t >= self._slot * FRAME_PERIOD - 1e-9:
                 if self.worker is None:
                     self.camera_frame(t)
-                else:
-                    self._submit_frame(t)
-                self._slot += 1
+                    self._slot += 1
+                elif self._submit_frame(t):
+                    # the next instant after this capture (a worker busy at an instant defers
+                    # it to its first free tick: dual_arm_vision module docstring)
+                    nxt = int(t / FRAME_PERIOD + 1e-9) + 1
+                    self.frames_skipped += nxt - self._slot - 1
+                    self._slot = nxt
             if self.worker is not None:
                 self._use_latest()
         k = self.scene.kinematics(self.scene.q_ref)
@@ -604,13 +610,17 @@ class DualArmSlave(SlaveStation):
                               self.trackers[1].coarse)
         return self._seen
 
-    def _submit_frame(self, t: float) -> None:
-        """Real time: hands this frame instant's plant snapshot to the vision worker."""
+    def _submit_frame(self, t: float) -> bool:
+        """Real time: hands this tick's plant snapshot to the vision worker; False while it is
+        busy (the frame is then tried again next tick)."""
         assert self.worker is not None
+        if self.worker.busy():
+            self.worker.deferred += 1
+            return False
         sc = self.scene
         k = sc.kinematics(sc.q)
         d = sc.plant.data
-        self.worker.submit(self._slot, t, np.asarray(d.qpos), np.asarray(d.mocap_pos), k["R_c"], k["o_c"])
+        return self.worker.submit(self._slot, t, np.asarray(d.qpos), np.asarray(d.mocap_pos), k["R_c"], k["o_c"])
 
     def _use_latest(self) -> None:
         """Real time: the worker's latest measurement, if newer than the one in use."""

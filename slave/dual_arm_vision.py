@@ -8,8 +8,13 @@ and goes on; the worker renders that state with a MuJoCo data of its own (its ow
 context), runs the trackers and publishes the measurement; the
 controller uses the latest one published (its capture time gives the log's
 ``vision_age_s``: the frame's age, processing included). A frame instant that finds the
-worker still busy is skipped (:attr:`VisionWorker.skipped`): the measurement in use then
-ages one more period, the control tick never waits.
+worker still busy is deferred to the first tick that finds it free (the snapshot is that
+tick's; :attr:`VisionWorker.deferred` counts the ticks refused), and the next frame instant
+is the first one after the capture: a frame period whose instant the capture has passed is
+skipped (``DualArmSlave.frames_skipped``). The control tick never waits. (Skipping every
+instant that found the worker busy aged the measurement by a whole period each time: with
+the slave loop behind its deadlines, a scenario-clock period passes in less wall time than
+a frame takes.)
 
 Lockstep keeps the synchronous frame of :meth:`~teleop.slave.dual_arm.DualArmSlave.camera_frame`
 (the measurement is used from the tick it is taken: deterministic).
@@ -76,8 +81,8 @@ class VisionWorker:
         self._busy = False
         #: the latest measurement
         self.latest: Measurement | None = None
-        #: frame instants skipped because the worker was busy; frames done
-        self.skipped = 0
+        #: submissions refused because the worker was busy; frames done
+        self.deferred = 0
         self.done = 0
         self.error: str | None = None
 
@@ -93,14 +98,19 @@ class VisionWorker:
 
     def submit(self, frame: int, t: float, qpos: np.ndarray, mocap_pos: np.ndarray,
                R_c: np.ndarray, o_c: np.ndarray) -> bool:
-        """Hands over the snapshot of one frame instant; False (skipped) while busy."""
+        """Hands over the snapshot of one frame instant; False (deferred) while busy."""
         self._poll()
         if self._busy:
-            self.skipped += 1
+            self.deferred += 1
             return False
         self._conn.send(("frame", frame, float(t), np.array(qpos), np.array(mocap_pos), np.array(R_c), np.array(o_c)))
         self._busy = True
         return True
+
+    def busy(self) -> bool:
+        """Whether the worker is still on the last snapshot (reads what it has sent)."""
+        self._poll()
+        return self._busy
 
     def poll(self) -> Measurement | None:
         """The latest measurement (reads what the worker has sent, never waits)."""
