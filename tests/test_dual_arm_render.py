@@ -127,6 +127,38 @@ print(json.dumps({{"n_corners": int(len(corners)), "cut": bool(cut), "area": flo
 """
 
 
+#: the worker busy at frame instants: each tick at (or after) an instant hands over a snapshot
+#: only once the worker is free; a capture late past the next instant skips that one
+DEFER = f"""
+import json, numpy as np
+from teleop.channel.schemes.base import SlaveReference
+from teleop.common.runtime.scenario import load_scenario
+from teleop.slave.dual_arm import DualArmSlave
+z = np.zeros(3)
+ref = SlaveReference(z, z, z, z)
+s = DualArmSlave(load_scenario("{SCEN}", ['slave.options.camera.mode="render"', "slave.options.camera.worker=true"]))
+dt = s.dt
+log = []
+def tick(t, wait=False):
+    if wait:
+        assert s.worker.wait_idle(60.0)
+    s.step(t, dt, ref, 0.0)
+    log.append([t, s._slot, s.frames_skipped, s.worker.deferred])
+tick(0.0)                     # frame 0 handed over
+tick(0.052)                   # instant 1, one tick later: the worker still on frame 0 (render + PnP,
+                              # ~15 ms with a software GL, against a ~2 ms tick): deferred
+busy_at_1 = s.worker.deferred
+tick(0.056, wait=True)        # free: frame 1 captured now, late
+tick(0.100)                   # instant 2: busy again
+tick(0.168, wait=True)        # captured past instant 3: instant 3 skipped, the next is 4
+assert s.worker.wait_idle(60.0)
+s._use_latest()
+out = {{"log": log, "busy_at_1": busy_at_1, "frame": s.frame, "frame_t": s.frame_t, "done": s.worker.done}}
+s.close()
+print(json.dumps(out))
+"""
+
+
 def _run(script: str) -> dict:
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY", "MUJOCO_GL")}
     out = subprocess.run([sys.executable, "-c", script], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
@@ -216,6 +248,19 @@ def test_vision_worker_measures_what_the_synchronous_frame_does():
     assert sync["frame0"] == 0 and asyn["frame0"] == -1
     assert asyn["frame"] == 0 and asyn["seen"] == sync["seen"] and sync["seen"][0]   # the goal (the occluder may be out of view)
     np.testing.assert_allclose(np.array(asyn["boxes"]), np.array(sync["boxes"]), atol=1e-9)
+
+
+def test_a_busy_worker_defers_the_frame_to_its_first_free_tick():
+    """Real time: a frame instant that finds the vision worker busy is not dropped (that aged
+    the measurement a whole period): the first tick that finds it free hands over its own
+    snapshot, and the next instant is the first after that capture."""
+    r = _run(DEFER)
+    log = {round(t, 3): (slot, skipped, deferred) for t, slot, skipped, deferred in r["log"]}
+    assert log[0.0][0] == 1
+    assert r["busy_at_1"] >= 1 and log[0.052][0] == 1            # deferred, not skipped
+    assert log[0.056][0] == 2 and log[0.056][1] == 0              # captured at 0.056 s
+    assert log[0.1][0] == 2 and log[0.168][0] == 4 and log[0.168][1] == 1   # instant 3 passed: skipped
+    assert r["frame"] == 2 and abs(r["frame_t"] - 0.168) < 1e-12 and r["done"] == 3, r
 
 
 def test_moving_occluder_in_render_mode_with_the_derived_robust_bounds():
