@@ -120,6 +120,8 @@ VISION_FIELDS: dict[str, str] = {
 _SAMPLES = np.linspace(0.0, 1.0, 25)[:, None]
 #: the render mode's camera period [s] (20 Hz: every 12.5 ticks at 250 Hz, on this clock)
 FRAME_PERIOD = 0.05
+#: the occluder's velocity track is stale after this long without a fix [s] (out of view)
+TRACK_GAP = 2.5 * FRAME_PERIOD
 
 TIMING_FIELDS: dict[str, str] = {"t": "number", "control": "number", "plant": "number"}
 
@@ -520,7 +522,7 @@ class DualArmSlave(SlaveStation):
         # while the occluder is out of view (no fix for 2.5 frame periods)
         if self.trackers is None:
             occ_vel = self._occluder_velocity(t, occ_v)
-        elif self._occ_filter.x is not None and t - self._occ_filter.t <= 2.5 * FRAME_PERIOD:
+        elif self._track_live(t):
             occ_vel = np.repeat(self._occ_filter.v[None], len(occ_v), axis=0)
         else:
             occ_vel = None
@@ -614,8 +616,7 @@ class DualArmSlave(SlaveStation):
         """Real time: hands this tick's plant snapshot to the vision worker; False while it is
         busy (the frame is then tried again next tick)."""
         assert self.worker is not None
-        if self.worker.busy():
-            self.worker.deferred += 1
+        if not self.worker.ready():  # busy: no snapshot taken
             return False
         sc = self.scene
         k = sc.kinematics(sc.q)
@@ -643,10 +644,15 @@ class DualArmSlave(SlaveStation):
         # the occluder's velocity estimate (its centre's fixes, alpha-beta filter, track module)
         if seen[1] and not coarse:
             f = self._occ_filter
-            if f.x is None or t - f.t > 2.5 * FRAME_PERIOD:
+            if not self._track_live(t):
                 f.reset(t, boxes[1].mean(axis=0))       # a new track: the occluder (re-)entered the view
             else:
                 f.update(t, boxes[1].mean(axis=0))
+
+    def _track_live(self, t: float) -> bool:
+        """Whether the occluder's velocity track has a fix within :data:`TRACK_GAP` of ``t``."""
+        f = self._occ_filter
+        return f.x is not None and t - f.t <= TRACK_GAP
 
     def _occluder_velocity(self, t: float, occ_v: np.ndarray) -> np.ndarray:
         """The occluder's own velocity (per vertex, world [m/s]) from its two latest pose
@@ -732,7 +738,7 @@ class DualArmSlave(SlaveStation):
         (gate, hold 1 s) 1 / 1; the raw estimate (max(60, |v̂|), earlier) 1 / 2.
         """
         f = self._occ_filter
-        if f.x is None or t - f.t > 2.5 * FRAME_PERIOD:
+        if not self._track_live(t):
             return 0.0
         c = k["R_c"].T @ (f.x - k["o_c"])
         if c[2] <= 0.0:

@@ -99,18 +99,19 @@ class VisionWorker:
     def submit(self, frame: int, t: float, qpos: np.ndarray, mocap_pos: np.ndarray,
                R_c: np.ndarray, o_c: np.ndarray) -> bool:
         """Hands over the snapshot of one frame instant; False (deferred) while busy."""
-        self._poll()
-        if self._busy:
-            self.deferred += 1
+        if not self.ready():
             return False
         self._conn.send(("frame", frame, float(t), np.array(qpos), np.array(mocap_pos), np.array(R_c), np.array(o_c)))
         self._busy = True
         return True
 
-    def busy(self) -> bool:
-        """Whether the worker is still on the last snapshot (reads what it has sent)."""
+    def ready(self) -> bool:
+        """Whether the worker takes a snapshot now (reads what it has sent); a False is
+        counted in :attr:`deferred` (the caller tries again next tick)."""
         self._poll()
-        return self._busy
+        if self._busy:
+            self.deferred += 1
+        return not self._busy
 
     def poll(self) -> Measurement | None:
         """The latest measurement (reads what the worker has sent, never waits)."""

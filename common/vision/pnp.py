@@ -179,7 +179,7 @@ def reacquire(cam: PinholeCamera, box: ColourBox, corners_px: np.ndarray, blob: 
         if t_co is None or area < ONE_CORNER_MIN_AREA:
             return None
         # scored on polygons (the blob's hull against each silhouette clipped to the image:
-        # convex, cv2.intersectConvexConvex), not rasters: ~3 ms for the 72, not ~25
+        # convex, cv2.intersectConvexConvex), not rasters: 4.4 ms for the 72, against ~24 ms
         contours, _ = cv2.findContours(blob, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
         blob_hull = cv2.convexHull(max(contours, key=cv2.contourArea)).reshape(-1, 2).astype(np.float32)
         blob_area = float(cv2.contourArea(blob_hull))
