@@ -38,10 +38,16 @@ Kernels: each joint-manifold problem runs once per ``--kernels`` entry (default
 (:mod:`teleop.common.control.mpsmc.native`), side by side, each with its wall time and
 its CPU time on the thread (``time.thread_time``; less sensitive to other processes).
 
+Hierarchies: each problem also runs once per ``--hierarchies`` entry (default
+``cascade,daqp``): the cascade of PIQP QPs (:func:`teleop.common.control.hqp.solve_hierarchy`,
+the default) and the whole hierarchy in one DAQP call (:mod:`teleop.common.control.lexqp`;
+with the native kernel the QP ticks then stay in the compiled call).
+
 The issue-15 targets are printed at the end with met / NOT met: the 7-DoF step on the
 closed-form path p99 <= 150 us, the 4-DoF ticks that run the QP cascade p99 <= 300 us.
 
-Run:  ``.venv/bin/python benchmarks/bench_mpsmc.py [--ticks 1500] [--gc] [--pace HZ] [--kernels numpy,native]``
+Run:  ``.venv/bin/python benchmarks/bench_mpsmc.py [--ticks 1500] [--gc] [--pace HZ] [--kernels numpy,native]
+[--hierarchies cascade,daqp]``
 """
 
 from __future__ import annotations
@@ -158,9 +164,12 @@ def _wait_until(t_next: float, spin_s: float = 2e-4) -> None:
 
 
 def bench(
-    name: str, setup, ticks: int, keep_gc: bool, fast_path: bool = True, pace_hz: float = 0.0, kernel: str = "numpy"
+    name: str, setup, ticks: int, keep_gc: bool, fast_path: bool = True, pace_hz: float = 0.0, kernel: str = "numpy",
+    hierarchy: str = "cascade",
 ) -> dict[str, np.ndarray]:
     ctrl, plant, force = setup()
+    if hierarchy != "cascade":
+        ctrl.config = replace(ctrl.config, hierarchy=hierarchy)
     if not fast_path:
         ctrl.config = replace(ctrl.config, closed_form_fast_path=False)
     if kernel != "numpy":
@@ -210,7 +219,7 @@ def bench(
                                               "floor_pin": floor_pin, "floor_qp": floor_qp, "nqp": nqp, "cf": cf}.items()}
     floor = r["floor_pin"] + r["floor_qp"]
     fast = r["cf"].astype(bool)
-    print(f"\n{name}, kernel {kernel!r}  ({ticks - 50} ticks timed; closed-form fast path on {fast.mean() * 100:.1f} % of them, "
+    print(f"\n{name}, kernel {kernel!r}, hierarchy {hierarchy!r}  ({ticks - 50} ticks timed; closed-form fast path on {fast.mean() * 100:.1f} % of them, "
           f"{np.mean(r['nqp']):.2f} PIQP calls/tick on average; statuses {ctrl.status_counts}; {_load()})")
     print(f"  controller step          {_pct(r['step'])}   CPU (thread time) {_pct(r['cpu'])}")
     print(f"    model + task terms     {_pct(r['model'])}")
@@ -239,19 +248,24 @@ def main() -> None:
                     help="pace the ticks at HZ like the real-time loop (default: back to back)")
     ap.add_argument("--kernels", default="numpy,native",
                     help="MPSMCConfig.kernel values to run side by side (default numpy,native)")
+    ap.add_argument("--hierarchies", default="cascade,daqp",
+                    help="MPSMCConfig.hierarchy values to run side by side (default cascade,daqp)")
     args = ap.parse_args()
     kernels = [k for k in args.kernels.split(",") if k]
+    hierarchies = [h for h in args.hierarchies.split(",") if h]
     pacing = f"paced at {args.pace:g} Hz" if args.pace > 0 else "back to back"
-    print(f"{_load()}; ticks {pacing}; kernels {kernels}")
+    print(f"{_load()}; ticks {pacing}; kernels {kernels}; hierarchies {hierarchies}")
     res = {}
     for name, setup in (("4dof-3.7", _setup_4dof_37), ("4dof-2lvl", _setup_4dof_2lvl), ("7dof-2lvl", _setup_7dof)):
         for kernel in kernels:
             if kernel != "numpy" and name == "4dof-3.7":
                 continue  # task manifold (3.62): the native kernel implements the joint manifold only
-            res[name, kernel] = bench(name, setup, args.ticks, args.gc, not args.no_fast_path, args.pace, kernel)
+            for hier in hierarchies:
+                res[name, kernel, hier] = bench(name, setup, args.ticks, args.gc, not args.no_fast_path, args.pace,
+                                                kernel, hier)
     print(f"\ntargets (issue 15; {_load()}):")
     for kernel in kernels:
-        r7 = res.get(("7dof-2lvl", kernel))
+        r7 = res.get(("7dof-2lvl", kernel, hierarchies[0])) if hierarchies else None
         if r7 is None:
             continue
         cfm = r7["cf"].astype(bool)
@@ -264,15 +278,17 @@ def main() -> None:
                   f"{'met' if p99 <= 150 else 'NOT met'} (CPU p99: {'met' if np.percentile(cpu7, 99) * 1e6 <= 150 else 'NOT met'})")
     for name in ("4dof-3.7", "4dof-2lvl"):
         for kernel in kernels:
-            r = res.get((name, kernel))
-            if r is None:
-                continue
-            qp = ~r["cf"].astype(bool)
-            if qp.any():
-                p50, p99 = np.percentile(r["step"][qp], 50) * 1e6, np.percentile(r["step"][qp], 99) * 1e6
-                print(f"  {name} ticks that run the QP cascade, kernel {kernel!r}: p50 {p50:.0f} / p99 {p99:.0f} us "
-                      f"vs p99 <= 300 us: {'met' if p99 <= 300 else 'NOT met'}"
-                      + ("  (the cascade is numpy's on either kernel)" if kernel != "numpy" else ""))
+            for hier in hierarchies:
+                r = res.get((name, kernel, hier))
+                if r is None:
+                    continue
+                qp = ~r["cf"].astype(bool)
+                if qp.any():
+                    p50, p99 = np.percentile(r["step"][qp], 50) * 1e6, np.percentile(r["step"][qp], 99) * 1e6
+                    where = ("  (the cascade is numpy's on either kernel)" if kernel != "numpy" and hier == "cascade"
+                             else "  (in the compiled kernel)" if kernel != "numpy" else "")
+                    print(f"  {name} ticks that run the QP, kernel {kernel!r}, hierarchy {hier!r}: p50 {p50:.0f} / "
+                          f"p99 {p99:.0f} us vs p99 <= 300 us: {'met' if p99 <= 300 else 'NOT met'}{where}")
 
 
 if __name__ == "__main__":

@@ -35,7 +35,7 @@ Options (``[master.options]`` / ``[slave.options]``, all optional; see
 ``friction_stribeck``, ``friction_smoothing``, ``friction_estimate``,
 ``actuation_delay``, ``torque_fir``, ``predict``, ``force_noise``, ``force_sensor``,
 ``observer_gain``, ``q0``, ``orientation_impedance``, ``joint_damping``,
-``joint_weight``, ``kernel``, ``plant_kernel``, ``viewer``, ``render_dir``, ``render_fps``, ``render_size``.
+``joint_weight``, ``kernel``, ``hierarchy``, ``plant_kernel``, ``viewer``, ``render_dir``, ``render_fps``, ``render_size``.
 """
 
 from __future__ import annotations
@@ -62,7 +62,7 @@ from teleop.common.control.mpsmc import (
     StribeckFriction,
     TorqueLimit,
 )
-from teleop.common.control.mpsmc.config import KERNELS
+from teleop.common.control.mpsmc.config import HIERARCHIES, KERNELS
 from teleop.common.control.robot_model import RobotModel
 from teleop.common.errors import ConfigError
 from teleop.common.scenario.config import Scenario, StationConfig
@@ -185,6 +185,10 @@ class ArmOptions:
             one compiled call (:mod:`teleop.common.control.mpsmc.native`; equal to the
             numpy path to rounding, not bit for bit; the joint-manifold controllers
             ``mpsmc`` only).
+        hierarchy: ``"cascade"`` (default) or ``"daqp"``: how a tick that needs the QP
+            solves the hierarchy (``MPSMCConfig.hierarchy``; ``"daqp"``: one call of DAQP's
+            lexicographic solver, :mod:`teleop.common.control.lexqp`; with ``kernel =
+            "native"`` such ticks stay in the compiled kernel).
         plant_kernel: ``"numpy"`` (default) or ``"native"``: the simulated plant's
             control period (physics steps, friction (3.78), the station's force at the
             TCP) in one compiled call (``common/sim/plants/_plant.c``; equal to the numpy
@@ -217,6 +221,7 @@ class ArmOptions:
     joint_damping: float = 10.0
     joint_weight: float = 0.01
     kernel: str = "numpy"
+    hierarchy: str = "cascade"
     plant_kernel: str = "numpy"
     viewer: bool = False
     render_dir: str = ""
@@ -252,6 +257,8 @@ class ArmOptions:
             kw["smc_law"] = choice(g("smc_law"), k("smc_law"), ("unit_vector", "elementwise"))
         if "kernel" in table:
             kw["kernel"] = choice(g("kernel"), k("kernel"), KERNELS)
+        if "hierarchy" in table:
+            kw["hierarchy"] = choice(g("hierarchy"), k("hierarchy"), HIERARCHIES)
         if "plant_kernel" in table:
             kw["plant_kernel"] = choice(g("plant_kernel"), k("plant_kernel"), PLANT_KERNELS)
         if "friction_smoothing" in table:
@@ -639,7 +646,7 @@ class ArmCore:
         # the controller: estimated model only (Secs. 4.2-4.3)
         d = o.prediction_steps
         cfg = MPSMCConfig(dt=dt, k1=o.k1, k2=o.k2, smc_law=o.smc_law, delay_steps=d, predict_delay=d > 0,
-                          kernel=o.kernel)
+                          kernel=o.kernel, hierarchy=o.hierarchy)
         variant = CONTROLLERS[o.controller]
         if variant is not None:
             cfg = cfg.with_variant(variant)
@@ -656,9 +663,9 @@ class ArmCore:
         try:
             self.ctrl = MPSMC(est, cfg, [self.task, [self.orientation, self.joints]], limits, friction=fest)
         except ConfigError as exc:
-            if exc.key != "kernel":
+            if exc.key not in ("kernel", "hierarchy"):
                 raise
-            raise ConfigError(f"{role}.options.kernel", exc.message) from exc
+            raise ConfigError(f"{role}.options.{exc.key}", exc.message) from exc
         self.task.set_reference(self.p0)
         self._ref = (np.zeros(3), np.zeros(3), np.zeros(3))
         self.rng = np.random.default_rng(seed + 8)

@@ -21,7 +21,10 @@
  * and, only when every limit row holds (the closed form then is the cascade's optimum,
  * Sec. 3.6.1), commits the controller state: q_dot_0 += T_s v_0, int u += T_s u,
  * int I_i += T_s I_i(v_0). Otherwise nothing is changed and the caller runs the numpy
- * tick (QP cascade) from the same snapshot. Rigid-body terms (B, n, J, Jdot qdot) are
+ * tick (QP cascade) from the same snapshot; or, with the lifted hierarchy of lexqp.py bound
+ * (bind_qp), the kernel writes that hierarchy's rows (the limit rows, each level's objective
+ * rows) into the caller's arrays, keeps the tick's terms, and finish(v_0) completes the tick
+ * from the v_0 DAQP returns (MPSMCConfig.hierarchy = "daqp"). Rigid-body terms (B, n, J, Jdot qdot) are
  * pinocchio's, computed by the caller; LAPACK comes from scipy.linalg.cython_lapack
  * (no link-time dependency). The layout of the parameters and of the per-tick
  * arguments is packed by native.py, which is the only caller.
@@ -76,6 +79,12 @@ typedef struct {
     double ucm[MAXR * MAXNV], vtcm[MAXNV * MAXNV];
     double work[4 * MAXNV * MAXNV + MAXR + 9 * MAXNV + 64];
     int iwork[8 * MAXNV];
+    /* the lifted hierarchy (lexqp.LiftedLayout) the kernel fills when a limit row fails */
+    PyObject *qpA, *qpbu, *qpbl;
+    int qp_cols, qp_rows;
+    /* the terms of a tick whose limit row failed, for finish() */
+    int sv_valid;
+    double sv_M[MAXNV * MAXNV], sv_bias[MAXNV], sv_vsmc[MAXNV], sv_u[MAXNV], sv_s[MAXNV];
 } Kernel;
 
 /* ------------------------------------------------------------------ arrays */
@@ -220,7 +229,80 @@ static int svd(Kernel *K, const double *X, int r, int c, double *U, double *S, d
 }
 
 /* ------------------------------------------------------------------- object */
-static void Kernel_dealloc(Kernel *self) { Py_TYPE(self)->tp_free((PyObject *)self); }
+static void Kernel_dealloc(Kernel *self) {
+    Py_XDECREF(self->qpA);
+    Py_XDECREF(self->qpbu);
+    Py_XDECREF(self->qpbl);
+    Py_TYPE(self)->tp_free((PyObject *)self);
+}
+
+/* rows of the lifted hierarchy's hard block that carry x: 2 nv per limit, then each level's
+ * objective rows (its tasks, then the lower-task damping rows of levels > 0) */
+static int qp_rows(const Kernel *self) {
+    int r = 2 * self->nv * self->nlim;
+    for (int l = 0; l < self->nlevel; l++) {
+        for (int t = self->level_first[l]; t < self->level_first[l + 1]; t++) r += self->task[t].m;
+        if (l > 0 && self->lam > 0) r += self->nv;
+    }
+    return r;
+}
+
+/* a bound for DAQP: +-inf as its infinity 1e30 */
+static double qp_bound(double x) { return x > 1e30 ? 1e30 : x < -1e30 ? -1e30 : x; }
+
+/* tau = B (v_0 + v_smc) + bias clipped (3.2), the residuals I_i(v_0) and their integrals, and the
+ * state q_dot_0 += T_s v_0, int u += T_s u; returns whether tau was clipped */
+static int tail(Kernel *self, const double *M, const double *v0, const double *vsmc, const double *bias,
+                const double *u, double *tau, double *tau_req, double **res_out, double **res_int, double *q0d,
+                double *iu) {
+    const int nv = self->nv;
+    int saturated = 0;
+    double vout[MAXNV];
+    for (int j = 0; j < nv; j++) vout[j] = v0[j] + vsmc[j];
+    matvec(M, vout, tau_req, nv, nv);
+    for (int j = 0; j < nv; j++) {
+        tau_req[j] = tau_req[j] + bias[j];
+        tau[j] = self->clip ? fmin(fmax(tau_req[j], self->tau_lo[j]), self->tau_hi[j]) : tau_req[j];
+        if (self->clip && (isnan(tau_req[j]))) tau[j] = tau_req[j];
+    }
+    for (int t = 0; t < self->ntask; t++) {
+        const int m = self->task[t].m;
+        for (int i = 0; i < m; i++) {
+            double av = 0.0;
+            for (int c = 0; c < nv; c++) av += self->A[t][i * nv + c] * v0[c];
+            res_out[t][i] = av - self->b[t][i];
+            res_int[t][i] += self->dt * res_out[t][i];
+        }
+    }
+    for (int j = 0; j < nv; j++) {
+        q0d[j] = q0d[j] + self->dt * v0[j];
+        if (self->sliding) iu[j] += self->dt * u[j];
+        if (tau[j] != tau_req[j]) saturated = 1;
+    }
+    return saturated;
+}
+
+/* the step's result tuple from its output arrays (takes the references of outs[]) */
+static PyObject *result(Kernel *self, PyObject **outs, int saturated) {
+    const int nt = self->ntask;
+    PyObject *res = PyTuple_New(nt), *err = PyTuple_New(nt), *s0 = PyTuple_New(nt), *ret = NULL;
+    if (res && err && s0) {
+        for (int t = 0; t < nt; t++) { /* the tuples take the references */
+            PyTuple_SET_ITEM(res, t, outs[5 + 3 * t]);
+            PyTuple_SET_ITEM(err, t, outs[6 + 3 * t]);
+            PyTuple_SET_ITEM(s0, t, outs[7 + 3 * t]);
+            outs[5 + 3 * t] = outs[6 + 3 * t] = outs[7 + 3 * t] = NULL;
+        }
+        ret = Py_BuildValue("(OOOOOONNN)", saturated ? Py_True : Py_False, outs[0], outs[1], outs[2], outs[3],
+                            outs[4], res, err, s0);
+        res = err = s0 = NULL;
+    }
+    Py_XDECREF(res);
+    Py_XDECREF(err);
+    Py_XDECREF(s0);
+    for (int k = 0; k < 5 + 3 * MAXT; k++) Py_XDECREF(outs[k]);
+    return ret;
+}
 
 #define NEED(cond, msg)                                        \
     do {                                                       \
@@ -350,6 +432,7 @@ static PyObject *Kernel_step(Kernel *self, PyObject *const *args, Py_ssize_t nar
     Bufs B;
     B.n = 0;
     int code = 0, a = 0;
+    self->sv_valid = 0;
     const Task *T0 = &self->task[0];
     PyObject *outs[5 + 3 * MAXT] = {NULL};
     int saturated = 0;
@@ -584,74 +667,177 @@ static PyObject *Kernel_step(Kernel *self, PyObject *const *args, Py_ssize_t nar
                 }
             }
         }
+        if (code == 2 && self->qpA) { /* the lifted hierarchy's x columns and bounds (lexqp.py) */
+            double *QA = (double *)PyArray_DATA((PyArrayObject *)self->qpA);
+            double *bu = (double *)PyArray_DATA((PyArrayObject *)self->qpbu);
+            double *bl = (double *)PyArray_DATA((PyArrayObject *)self->qpbl);
+            const int N = self->qp_cols;
+            int row = 0;
+            for (int k = 0; k < self->nlim; k++) { /* [G; -G] v_0 <= [up; -lo]: limits.py's inequality() */
+                const Limit *L = &self->lim[k];
+                for (int side = 0; side < 2; side++) {
+                    const double sg = side ? -1.0 : 1.0;
+                    for (int j = 0; j < nv; j++, row++) {
+                        double *g = QA + (size_t)row * N;
+                        if (L->kind == L_TORQUE) {
+                            double shift = L->share ? bias[j] + tsmc[j] : bias[j];
+                            for (int c = 0; c < nv; c++) g[c] = sg * M[j * nv + c];
+                            bu[row] = qp_bound(side ? -(L->lo[j] - shift) : L->hi[j] - shift);
+                        } else {
+                            double cc = 4.0 / (L->horizon * L->horizon), pred = qe[j] + L->horizon * ve[j];
+                            for (int c = 0; c < nv; c++) g[c] = c == j ? sg : 0.0;
+                            bu[row] = qp_bound(side ? -(cc * (L->lo[j] - pred)) : cc * (L->hi[j] - pred));
+                        }
+                    }
+                }
+            }
+            for (int l = 0; l < self->nlevel; l++) { /* sqrt(w) A_i v_0 - r = sqrt(w) b_i */
+                for (int t = self->level_first[l]; t < self->level_first[l + 1]; t++) {
+                    const Task *T = &self->task[t];
+                    const double w = T->weight == 1.0 ? 1.0 : T->sqrtw;
+                    for (int i = 0; i < T->m; i++, row++) {
+                        double *g = QA + (size_t)row * N;
+                        for (int c = 0; c < nv; c++) g[c] = w * self->A[t][i * nv + c];
+                        bu[row] = bl[row] = w * self->b[t][i];
+                    }
+                }
+                if (l > 0 && self->lam > 0)
+                    for (int i = 0; i < nv; i++, row++) {
+                        double *g = QA + (size_t)row * N;
+                        for (int c = 0; c < nv; c++) g[c] = i == c ? self->lam : 0.0;
+                        bu[row] = bl[row] = 0.0;
+                    }
+            }
+            memcpy(self->sv_M, M, sizeof(double) * nv * nv);
+            memcpy(self->sv_bias, bias, sizeof(double) * nv);
+            memcpy(self->sv_vsmc, vsmc, sizeof(double) * nv);
+            memcpy(self->sv_u, u, sizeof(double) * nv);
+            memcpy(self->sv_s, s, sizeof(double) * nv);
+            for (int t = 0; t < self->ntask; t++) {
+                memcpy(self->e[t], e_out[t], sizeof(double) * self->task[t].m);
+                memcpy(self->s0[t], s0_out[t], sizeof(double) * self->task[t].m);
+            }
+            self->sv_valid = 1;
+        }
         if (code) goto done;
     }
 
     /* ---- inverse dynamics (3.2), residuals, state */
-    {
-        double vout[MAXNV];
-        for (int j = 0; j < nv; j++) vout[j] = v0[j] + vsmc[j];
-        matvec(M, vout, tau_req, nv, nv);
-        for (int j = 0; j < nv; j++) {
-            tau_req[j] = tau_req[j] + bias[j];
-            tau[j] = self->clip ? fmin(fmax(tau_req[j], self->tau_lo[j]), self->tau_hi[j]) : tau_req[j];
-            if (self->clip && (isnan(tau_req[j]))) tau[j] = tau_req[j];
-        }
-        for (int t = 0; t < self->ntask; t++) {
-            const int m = self->task[t].m;
-            for (int i = 0; i < m; i++) {
-                double av = 0.0;
-                for (int c = 0; c < nv; c++) av += self->A[t][i * nv + c] * v0[c];
-                res_out[t][i] = av - self->b[t][i];
-                res_int[t][i] += self->dt * res_out[t][i];
-            }
-        }
-        for (int j = 0; j < nv; j++) {
-            q0d[j] = q0d[j] + self->dt * v0[j];
-            if (self->sliding) iu[j] += self->dt * u[j];
-            if (tau[j] != tau_req[j]) saturated = 1;
-        }
-    }
+    saturated = tail(self, M, v0, vsmc, bias, u, tau, tau_req, res_out, res_int, q0d, iu);
 done:
     release(&B);
     if (code) {
         for (int k = 0; k < 5 + 3 * MAXT; k++) Py_XDECREF(outs[k]);
         return PyLong_FromLong(code);
     }
-    {
-        const int nt = self->ntask;
-        PyObject *res = PyTuple_New(nt), *err = PyTuple_New(nt), *s0 = PyTuple_New(nt), *ret = NULL;
-        if (res && err && s0) {
-            for (int t = 0; t < nt; t++) { /* the tuples take the references */
-                PyTuple_SET_ITEM(res, t, outs[5 + 3 * t]);
-                PyTuple_SET_ITEM(err, t, outs[6 + 3 * t]);
-                PyTuple_SET_ITEM(s0, t, outs[7 + 3 * t]);
-                outs[5 + 3 * t] = outs[6 + 3 * t] = outs[7 + 3 * t] = NULL;
-            }
-            ret = Py_BuildValue("(OOOOOONNN)", saturated ? Py_True : Py_False, outs[0], outs[1], outs[2], outs[3],
-                                outs[4], res, err, s0);
-            res = err = s0 = NULL;
-        }
-        Py_XDECREF(res);
-        Py_XDECREF(err);
-        Py_XDECREF(s0);
-        for (int k = 0; k < 5 + 3 * MAXT; k++) Py_XDECREF(outs[k]);
-        return ret;
-    }
+    return result(self, outs, saturated);
 fail:
     release(&B);
     for (int k = 0; k < 5 + 3 * MAXT; k++) Py_XDECREF(outs[k]);
     return NULL;
 }
 
+/* bind_qp(A, bu, bl): the lifted hierarchy's arrays (lexqp.LiftedLayout), filled by a step whose
+ * limit row fails; A C-contiguous float64 (rows >= qp_rows, cols >= nv), bu and bl of A's rows */
+static PyObject *Kernel_bind_qp(Kernel *self, PyObject *args) {
+    PyObject *A, *bu, *bl;
+    if (!PyArg_ParseTuple(args, "OOO", &A, &bu, &bl)) return NULL;
+    const int need = qp_rows(self);
+    if (!PyArray_Check(A) || PyArray_NDIM((PyArrayObject *)A) != 2 || PyArray_TYPE((PyArrayObject *)A) != NPY_DOUBLE ||
+        !PyArray_IS_C_CONTIGUOUS((PyArrayObject *)A) || !PyArray_ISWRITEABLE((PyArrayObject *)A) ||
+        PyArray_DIM((PyArrayObject *)A, 0) < need || PyArray_DIM((PyArrayObject *)A, 1) < self->nv) {
+        PyErr_Format(PyExc_ValueError, "native kernel bind_qp: A must be a writable C-contiguous float64 matrix of "
+                     ">= %d rows and >= %d columns", need, self->nv);
+        return NULL;
+    }
+    const npy_intp m = PyArray_DIM((PyArrayObject *)A, 0);
+    PyObject *v[2] = {bu, bl};
+    for (int k = 0; k < 2; k++)
+        if (!PyArray_Check(v[k]) || PyArray_NDIM((PyArrayObject *)v[k]) != 1 ||
+            PyArray_TYPE((PyArrayObject *)v[k]) != NPY_DOUBLE || !PyArray_IS_C_CONTIGUOUS((PyArrayObject *)v[k]) ||
+            !PyArray_ISWRITEABLE((PyArrayObject *)v[k]) || PyArray_DIM((PyArrayObject *)v[k], 0) != m) {
+            PyErr_SetString(PyExc_ValueError, "native kernel bind_qp: bu and bl must be writable float64 vectors of A's rows");
+            return NULL;
+        }
+    Py_INCREF(A);
+    Py_INCREF(bu);
+    Py_INCREF(bl);
+    Py_XDECREF(self->qpA);
+    Py_XDECREF(self->qpbu);
+    Py_XDECREF(self->qpbl);
+    self->qpA = A;
+    self->qpbu = bu;
+    self->qpbl = bl;
+    self->qp_cols = (int)PyArray_DIM((PyArrayObject *)A, 1);
+    self->qp_rows = need;
+    self->sv_valid = 0;
+    Py_RETURN_NONE;
+}
+
+/*
+ * finish(v_0, qdot0, int_u, <per task: res_int>): completes the last step, whose limit row
+ * failed, with the v_0 of the lifted hierarchy: the same result tuple as step, state committed.
+ */
+static PyObject *Kernel_finish(Kernel *self, PyObject *const *args, Py_ssize_t nargs) {
+    const int nv = self->nv, nt = self->ntask;
+    if (!self->sv_valid) {
+        PyErr_SetString(PyExc_RuntimeError, "native kernel finish: no step waiting for its v_0");
+        return NULL;
+    }
+    if (nargs != 3 + nt) {
+        PyErr_Format(PyExc_TypeError, "native kernel finish: expected %d arguments, got %zd", 3 + nt, nargs);
+        return NULL;
+    }
+    Bufs B;
+    B.n = 0;
+    PyObject *outs[5 + 3 * MAXT] = {NULL};
+    double *vin, *q0d, *iu, *res_int[MAXT], *res_out[MAXT];
+    if (!(vin = get(&B, args[0], nv, 0, "v0")) || !(q0d = get(&B, args[1], nv, 1, "qdot_0")) ||
+        !(iu = get(&B, args[2], nv, 1, "integral")))
+        return NULL;
+    for (int t = 0; t < nt; t++)
+        if (!(res_int[t] = get(&B, args[3 + t], self->task[t].m, 1, "residual integral"))) return NULL;
+    const int nout = 5 + 3 * nt;
+    for (int k = 0; k < nout; k++) {
+        outs[k] = new_vector(k < 5 ? nv : self->task[(k - 5) / 3].m);
+        if (!outs[k]) {
+            for (int q = 0; q < nout; q++) Py_XDECREF(outs[q]);
+            return NULL;
+        }
+    }
+#define OUT(k) ((double *)PyArray_DATA((PyArrayObject *)outs[k]))
+    double *tau = OUT(0), *tau_req = OUT(1), *v0 = OUT(2);
+    memcpy(v0, vin, sizeof(double) * nv);
+    memcpy(OUT(3), self->sv_vsmc, sizeof(double) * nv);
+    memcpy(OUT(4), self->sv_s, sizeof(double) * nv);
+    for (int t = 0; t < nt; t++) {
+        res_out[t] = OUT(5 + 3 * t);
+        memcpy(OUT(6 + 3 * t), self->e[t], sizeof(double) * self->task[t].m);
+        memcpy(OUT(7 + 3 * t), self->s0[t], sizeof(double) * self->task[t].m);
+    }
+#undef OUT
+    int saturated = tail(self, self->sv_M, v0, self->sv_vsmc, self->sv_bias, self->sv_u, tau, tau_req, res_out,
+                         res_int, q0d, iu);
+    self->sv_valid = 0;
+    return result(self, outs, saturated);
+}
+
+static PyObject *Kernel_qp_rows(Kernel *self, void *c) {
+    (void)c;
+    return PyLong_FromLong(qp_rows(self));
+}
+
 static PyMethodDef Kernel_methods[] = {
     {"step", (PyCFunction)(void (*)(void))Kernel_step, METH_FASTCALL, "One fused closed-form tick; see the module doc."},
+    {"bind_qp", (PyCFunction)Kernel_bind_qp, METH_VARARGS, "Bind the lifted hierarchy's arrays (lexqp.py)."},
+    {"finish", (PyCFunction)(void (*)(void))Kernel_finish, METH_FASTCALL, "Complete the last step from a v_0."},
     {NULL, NULL, 0, NULL}};
 
 static PyObject *Kernel_out_len(Kernel *self, void *c) {
     (void)c;
     return PyLong_FromLong(self->out_len); }
 static PyGetSetDef Kernel_getset[] = {{"out_len", (getter)Kernel_out_len, NULL, "length of the out buffer", NULL},
+                                      {"qp_rows", (getter)Kernel_qp_rows, NULL, "x rows of the lifted hierarchy", NULL},
                                       {NULL}};
 
 static PyTypeObject KernelType = {

@@ -18,6 +18,7 @@ __all__ = ["VARIANTS", "MPSMCConfig"]
 
 MANIFOLDS = ("joint", "task")
 KERNELS = ("numpy", "native")
+HIERARCHIES = ("cascade", "daqp")
 SMC_LAWS = ("unit_vector", "elementwise")
 
 
@@ -84,6 +85,11 @@ class MPSMCConfig:
             call (:mod:`~teleop.common.control.mpsmc.native`), equal to the numpy path to
             rounding (not bit-for-bit). Joint manifold only; the QP cascade, when a
             limit row fails, stays numpy's.
+        hierarchy: how a tick that needs the QP solves (3.65)-(3.67): ``"cascade"``
+            (default; one ``qp_solver`` QP per level, :func:`~teleop.common.control.hqp.solve_hierarchy`,
+            the golden results) or ``"daqp"``: the whole hierarchy in one call of DAQP's
+            lexicographic active-set solver (:mod:`~teleop.common.control.lexqp`; the
+            cascade's ε → 0 limit, no multipliers; needs the ``daqp`` package).
     """
 
     dt: float = 0.004
@@ -107,6 +113,7 @@ class MPSMCConfig:
     lower_task_damping: float = 0.1
     closed_form_fast_path: bool = True
     kernel: str = "numpy"
+    hierarchy: str = "cascade"
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -119,6 +126,8 @@ class MPSMCConfig:
             raise ConfigError("manifold", f"unknown manifold {self.manifold!r}; known: {MANIFOLDS}")
         if self.kernel not in KERNELS:
             raise ConfigError("kernel", f"unknown kernel {self.kernel!r}; known: {KERNELS}")
+        if self.hierarchy not in HIERARCHIES:
+            raise ConfigError("hierarchy", f"unknown hierarchy solver {self.hierarchy!r}; known: {HIERARCHIES}")
         if self.smc_law not in SMC_LAWS:
             raise ConfigError("smc_law", f"unknown law {self.smc_law!r}; known: {SMC_LAWS}")
         if self.manifold == "joint":

@@ -175,6 +175,14 @@ class MPSMC:
             raise ConfigError("qp_solver", str(exc)) from exc
         except ImportError:  # pragma: no cover - registry module absent
             pass
+        self._lex = None
+        if config.hierarchy == "daqp":  # fail here, not at the first QP tick
+            from teleop.common.control.lexqp import LexicographicHQP
+
+            try:
+                self._lex = LexicographicHQP()
+            except QPError as exc:
+                raise ConfigError("hierarchy", str(exc)) from exc
         self._sta = SuperTwisting(config.k1, config.k2, nv, config.dt, config.unit_eps, config.smc_law)
         self._nominal = NominalVelocity(nv, config.dt)
         self._predictor = (
@@ -459,6 +467,13 @@ class MPSMC:
         return out
 
     def _hqp(self, levels: list[Level]) -> HierarchyResult:
+        if self.config.hierarchy == "daqp":
+            lex = self._lex
+            if lex is None:  # a config replaced after construction
+                from teleop.common.control.lexqp import LexicographicHQP
+
+                lex = self._lex = LexicographicHQP()
+            return lex.solve(levels, self.nv)
         return solve_hierarchy(levels, self.nv, solver=self.config.qp_solver, regularization=self.config.qp_regularization)
 
     def _closed_form(self, terms: list[list[TaskTerms]]) -> np.ndarray:

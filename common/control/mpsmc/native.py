@@ -18,7 +18,12 @@ What stays in Python: the pinocchio snapshot (:meth:`RobotModel.compute`, pinocc
 algorithms), the task references, ``log3`` of the orientation error (pinocchio), the
 delay prediction (3.72)-(3.77), and every tick whose closed form fails a limit row: the
 kernel then changes nothing and the numpy tick runs the QP cascade (3.65)-(3.67) from the
-same snapshot. Results equal the numpy path to rounding (tests/test_native_kernel.py),
+same snapshot. With ``hierarchy = "daqp"`` such a tick stays here instead: the kernel
+writes the lifted hierarchy of :mod:`~teleop.common.control.lexqp` (the limit rows of
+``inequality()``, each level's objective rows and lower-task damping) into the arrays
+bound with ``bind_qp``, one DAQP call solves it, and ``finish(v_0)`` completes the tick
+(torque, residuals, state); only a hierarchy DAQP reports infeasible or unsolved goes
+to the numpy tick (and its slack-relaxed retry). Results equal the numpy path to rounding (tests/test_native_kernel.py),
 not bit for bit: the default stays ``"numpy"``, which the lockstep golden digests pin.
 
 Supported: tasks :class:`PositionTask`, :class:`OrientationTask`, :class:`JointTask`
@@ -31,6 +36,7 @@ impedances, weights and limits are packed when the controller is built (and agai
 
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
@@ -152,6 +158,20 @@ class NativeKernel:
         self._dims = tuple(t.dim for t in ctrl.tasks)
         #: ticks this kernel computed (the others ran the numpy tick)
         self.ticks = 0
+        #: of those, ticks whose closed form failed a limit row, solved by DAQP
+        self.qp_ticks = 0
+        self._lex = self._lay = None
+        if cfg.hierarchy == "daqp":
+            from teleop.common.control.lexqp import LexicographicHQP, LiftedLayout
+
+            self._lex = ctrl._lex if ctrl._lex is not None else LexicographicHQP()
+            damp = nv if cfg.lower_task_damping > 0 else 0
+            sizes = tuple((sum(t.dim for t in g) + (damp if li > 0 else 0), 0) for li, g in enumerate(ctrl.levels))
+            self._lay = LiftedLayout(nv, 0, 2 * nv * len(ctrl.limits), sizes)
+            self._k.bind_qp(self._lay.A, self._lay.bu, self._lay.bl)
+            if self._k.qp_rows != self._lay.m_in + sum(a for a, _ in sizes):  # pragma: no cover - layout mismatch
+                raise ConfigError("kernel", f"native QP layout mismatch: {self._k.qp_rows} rows")
+            self._names = tuple("+".join(t.name for t in g) for g in ctrl.levels)
 
     def tick(self, ctrl, q, v, ve, v_sigma, t_eval, kin, f_meas, t_start):
         """One closed-form tick; the ControlOutput, or None to run the numpy tick.
@@ -175,7 +195,17 @@ class NativeKernel:
             else:
                 args += (res_int[k], ref[0], ref[1], ref[2], task._force)
         r = self._k.step(*args)
-        if type(r) is int:  # 1: closed form not finite, 2: a limit row fails
+        qp = None
+        qp_status = ctrl._closed_form_status
+        if r == 2 and self._lay is not None:  # a limit row fails: the lifted hierarchy is filled
+            z, flag, iters = self._lex.run(self._lay)
+            if flag != 1 and flag != 2 or not math.isfinite(z[: ctrl.nv].sum()):
+                return None  # infeasible or unsolved: the numpy tick (relaxed retry, fallback)
+            r = self._k.finish(z[: ctrl.nv], ctrl._nominal.value, ctrl._sta.integral, *res_int)
+            qp = self._lex.result(self._lay, self._names, z, iters, t_k)
+            qp_status = ("optimal",) * len(self._names)
+            self.qp_ticks += 1
+        elif type(r) is int:  # 1: closed form not finite, 2: a limit row fails
             return None
         t_qp = time.perf_counter()
         cfg = ctrl.config
@@ -193,8 +223,8 @@ class NativeKernel:
         t_end = time.perf_counter()
         return ControlOutput(
             tau=tau, tau_requested=tau_req, status="ok", v0=v0, v_smc=v_smc, sigma_q=s, task_sigma=(),
-            task_residual=res, task_error=err, qp_status=ctrl._closed_form_status,
-            saturated=saturated, qp=None,
+            task_residual=res, task_error=err, qp_status=qp_status,
+            saturated=saturated, qp=qp,
             # the kernel fuses the sliding mode and the closed form: both are under "qp"
             timings={"model": t_k - t_start, "sliding": 0.0, "qp": t_qp - t_k, "total": t_end - t_start},
             message="",
