@@ -84,7 +84,8 @@ class MPSMCConfig:
             golden results) or ``"native"``: the closed-form tick fused in one compiled
             call (:mod:`~teleop.common.control.mpsmc.native`), equal to the numpy path to
             rounding (not bit-for-bit). Joint manifold only; the QP cascade, when a
-            limit row fails, stays numpy's.
+            limit row fails, stays numpy's (with ``hierarchy = "daqp"`` such a tick stays
+            in the kernel: it fills the lifted hierarchy, DAQP solves it).
         hierarchy: how a tick that needs the QP solves (3.65)-(3.67): ``"cascade"``
             (default; one ``qp_solver`` QP per level, :func:`~teleop.common.control.hqp.solve_hierarchy`,
             the golden results) or ``"daqp"``: the whole hierarchy in one call of DAQP's
