@@ -109,6 +109,8 @@ def _setup_4dof_37():
 
 
 def _setup_4dof_2lvl():
+    # teleop.common.sim.mpsmc_sim.two_level_controller() written out: bench_cpu_compare.py
+    # runs this file against older revisions, which do not have it
     model = planar4_model()
     t0 = PositionTask(EE_FRAME, Impedance(1.0, 4.0, 4.0, dim=2), "xy", name="T0")
     t1 = OrientationTask(EE_FRAME, Impedance(1.0, 4.0, 4.0, dim=1), "z", name="T1")

@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 from teleop.common.control.hqp import Equality, Inequality, LeastSquares, Level, solve_hierarchy
 from teleop.common.control.lexqp import LexicographicHQP, solve_lexicographic
-from teleop.common.control.mpsmc import MPSMC, Impedance, MPSMCConfig, OrientationTask, PositionTask, TorqueLimit
+from teleop.common.control.mpsmc import MPSMC, Impedance, MPSMCConfig, PositionTask
 from teleop.common.errors import ConfigError, QPError
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -128,20 +128,10 @@ def test_random_hierarchies_never_worse_than_the_cascade(seed: int) -> None:
 
 
 def _planar_pair(hierarchies=("cascade", "daqp"), kernels=("numpy", "numpy")):
-    from teleop.common.sim.mpsmc_sim import TARGET
-    from teleop.common.sim.plants.planar4 import (EE_FRAME, JOINT3_FRAME, Q0, planar4_friction_estimate,
-                                                   planar4_model, planar4_plant)
+    from teleop.common.sim.mpsmc_sim import two_level_controller
+    from teleop.common.sim.plants.planar4 import Q0, planar4_plant
 
-    ctrls = []
-    for h, k in zip(hierarchies, kernels, strict=True):
-        t0 = PositionTask(EE_FRAME, Impedance(1.0, 4.0, 4.0, dim=2), "xy", name="T0")
-        t1 = OrientationTask(EE_FRAME, Impedance(1.0, 4.0, 4.0, dim=1), "z", name="T1")
-        t2 = PositionTask(JOINT3_FRAME, Impedance(1.0, 10.0, 10.0, dim=2), "xy", name="T2")
-        t0.set_reference(TARGET)
-        t1.set_reference(OrientationTask.planar(0.0))
-        t2.set_reference([-1.0, 2.5])
-        ctrls.append(MPSMC(planar4_model(), MPSMCConfig(hierarchy=h, kernel=k), [t0, [t1, t2]],
-                           [TorqueLimit.symmetric(500.0, 4)], friction=planar4_friction_estimate()))
+    ctrls = [two_level_controller(MPSMCConfig(hierarchy=h, kernel=k)) for h, k in zip(hierarchies, kernels, strict=True)]
     plant = planar4_plant()
     plant.reset(Q0)
     return ctrls, plant

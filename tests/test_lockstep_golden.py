@@ -101,10 +101,9 @@ def platform() -> dict:
 def mpsmc_digest(name: str) -> list:
     """Digest of 400 closed-loop ticks of a 4-DoF MPSMC (the setups of bench_mpsmc.py)."""
     import numpy as np
-    from teleop.common.control.mpsmc import MPSMC, Impedance, MPSMCConfig, OrientationTask, PositionTask, TorqueLimit
-    from teleop.common.sim.mpsmc_sim import TARGET, build_controller, get_scenario
-    from teleop.common.sim.plants.planar4 import (EE_FRAME, JOINT3_FRAME, Q0, planar4_friction_estimate,
-                                                   planar4_model, planar4_plant)
+    from teleop.common.control.mpsmc import TorqueLimit
+    from teleop.common.sim.mpsmc_sim import TARGET, build_controller, get_scenario, two_level_controller
+    from teleop.common.sim.plants.planar4 import Q0, planar4_plant
 
     if name == "mpsmc-4dof-3.7":
         sc = get_scenario("3.7.1-regulation")
@@ -112,14 +111,7 @@ def mpsmc_digest(name: str) -> list:
         ctrl.limits = (TorqueLimit.symmetric(500.0, 4, sliding_share=True),)
         t0.set_reference(TARGET)
     else:
-        t0 = PositionTask(EE_FRAME, Impedance(1.0, 4.0, 4.0, dim=2), "xy", name="T0")
-        t1 = OrientationTask(EE_FRAME, Impedance(1.0, 4.0, 4.0, dim=1), "z", name="T1")
-        t2 = PositionTask(JOINT3_FRAME, Impedance(1.0, 10.0, 10.0, dim=2), "xy", name="T2")
-        t0.set_reference(TARGET)
-        t1.set_reference(OrientationTask.planar(0.0))
-        t2.set_reference([-1.0, 2.5])
-        ctrl = MPSMC(planar4_model(), MPSMCConfig(), [t0, [t1, t2]], [TorqueLimit.symmetric(500.0, 4)],
-                     friction=planar4_friction_estimate())
+        ctrl = two_level_controller()
     plant = planar4_plant()
     plant.reset(Q0)
     h = hashlib.sha256()

@@ -225,20 +225,10 @@ def test_replaced_config_repacks_the_kernel() -> None:
 def test_native_on_the_planar_arm_with_axis_subsets_and_cascade_ticks() -> None:
     """The 4-DoF two-level set-up of bench_mpsmc (xy position, z orientation, a second frame's
     xy position; about a tenth of its ticks run the QP cascade)."""
-    from teleop.common.sim.mpsmc_sim import TARGET
-    from teleop.common.sim.plants.planar4 import (EE_FRAME, JOINT3_FRAME, Q0 as Q4, planar4_friction_estimate,
-                                                   planar4_model, planar4_plant)
+    from teleop.common.sim.mpsmc_sim import two_level_controller
+    from teleop.common.sim.plants.planar4 import Q0 as Q4, planar4_plant
 
-    ctrls = []
-    for kernel in ("numpy", "native"):
-        t0 = PositionTask(EE_FRAME, Impedance(1.0, 4.0, 4.0, dim=2), "xy", name="T0")
-        t1 = OrientationTask(EE_FRAME, Impedance(1.0, 4.0, 4.0, dim=1), "z", name="T1")
-        t2 = PositionTask(JOINT3_FRAME, Impedance(1.0, 10.0, 10.0, dim=2), "xy", name="T2")
-        t0.set_reference(TARGET)
-        t1.set_reference(OrientationTask.planar(0.0))
-        t2.set_reference([-1.0, 2.5])
-        ctrls.append(MPSMC(planar4_model(), MPSMCConfig(kernel=kernel), [t0, [t1, t2]],
-                           [TorqueLimit.symmetric(500.0, 4)], friction=planar4_friction_estimate()))
+    ctrls = [two_level_controller(MPSMCConfig(kernel=kernel)) for kernel in ("numpy", "native")]
     plant = planar4_plant()
     plant.reset(Q4)
 

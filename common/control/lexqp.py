@@ -180,20 +180,14 @@ class LexicographicHQP:
             lay = self._layouts[key] = LiftedLayout(*key)
         A, bu, bl = lay.A, lay.bu, lay.bl
         row = 0
-        for c in eqs:
-            m = c.C.shape[0]
-            if c.C.shape[1] != n:
-                raise QPError(f"constraint {c.name!r} has {c.C.shape[1]} columns, n = {n}")
-            A[row : row + m, :n] = c.C
-            bu[row : row + m] = c.d
-            bl[row : row + m] = c.d
-            row += m
-        for c in ins:
-            m = c.G.shape[0]
-            if c.G.shape[1] != n:
-                raise QPError(f"constraint {c.name!r} has {c.G.shape[1]} columns, n = {n}")
-            A[row : row + m, :n] = c.G
-            bu[row : row + m] = c.h
+        for c, M, rhs in [(c, c.C, c.d) for c in eqs] + [(c, c.G, c.h) for c in ins]:
+            m = M.shape[0]
+            if M.shape[1] != n:
+                raise QPError(f"constraint {c.name!r} has {M.shape[1]} columns, n = {n}")
+            A[row : row + m, :n] = M
+            bu[row : row + m] = rhs
+            if row < lay.m_eq:  # the equalities come first
+                bl[row : row + m] = rhs
             row += m
         for lv in levels:
             for o in lv.objectives:

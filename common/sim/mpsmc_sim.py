@@ -60,6 +60,7 @@ __all__ = [
     "run_scenario",
     "run_variant",
     "trapezoid",
+    "two_level_controller",
 ]
 
 TS = 0.004  #: controller period T_s [s]
@@ -67,6 +68,21 @@ TARGET = np.array([2.0, 3.0])  #: Task 0 target [m]
 ORIENTATION_TARGET = 0.0  #: Task 1 target [rad]
 JOINT3_TARGET = np.array([-1.0, 2.5])  #: Task 2 target [m]
 VMAX, AMAX = 0.6, 0.3  #: trapezoidal profile [m/s], [m/s²]
+
+
+def two_level_controller(config: MPSMCConfig | None = None) -> MPSMC:
+    """The 4-DoF two-level set-up of the benches and tests, on the joint manifold (3.46):
+    T0 the end effector's xy at :data:`TARGET`, then T1 (its z orientation at 0) with T2
+    (the third joint's xy at (-1, 2.5)), 500 N m torque limits, the friction estimate.
+    About a tenth of its closed-loop ticks from :data:`Q0` need the QP."""
+    t0 = PositionTask(EE_FRAME, Impedance(1.0, 4.0, 4.0, dim=2), "xy", name="T0")
+    t1 = OrientationTask(EE_FRAME, Impedance(1.0, 4.0, 4.0, dim=1), "z", name="T1")
+    t2 = PositionTask(JOINT3_FRAME, Impedance(1.0, 10.0, 10.0, dim=2), "xy", name="T2")
+    t0.set_reference(TARGET)
+    t1.set_reference(OrientationTask.planar(ORIENTATION_TARGET))
+    t2.set_reference(JOINT3_TARGET)
+    return MPSMC(planar4_model(), config or MPSMCConfig(), [t0, [t1, t2]], [TorqueLimit.symmetric(500.0, 4)],
+                 friction=planar4_friction_estimate())
 
 
 def trapezoid(start: np.ndarray, goal: np.ndarray, vmax: float = VMAX, amax: float = AMAX) -> Callable[[float], tuple[np.ndarray, np.ndarray, np.ndarray]]:
