@@ -10,7 +10,10 @@ in its worker process (``camera.worker``, the default on the real-time clock) ag
 same paced run with the vision on the control thread: the controller tick p50/p99, the
 ticks over the 4 ms period, frames done / skipped / deferred and the age of the measurement used.
 
-    .venv/bin/python benchmarks/bench_vision.py [--duration 8]     # EGL is chosen when headless
+The controller-step run is repeated per ``--solvers`` entry (default ``piqp,daqp``: the
+servo QP on PIQP, the default, and on DAQP's active-set solver), side by side.
+
+    .venv/bin/python benchmarks/bench_vision.py [--duration 8] [--solvers piqp,daqp]   # EGL is chosen when headless
 """
 
 from __future__ import annotations
@@ -118,16 +121,9 @@ def bench_realtime(duration: float, worker: bool) -> None:
     s.close()
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--duration", type=float, default=8.0)
-    ap.add_argument("--realtime-only", action="store_true", help="only the real-time render-mode runs")
-    a = ap.parse_args()
-    if a.realtime_only:
-        bench_realtime(a.duration, worker=True)
-        bench_realtime(a.duration, worker=False)
-        return
-    sc = load_scenario(SCEN, ["scenario.clock=lockstep"])
+def bench_controller(duration: float, solver: str) -> None:
+    """The controller step per state and the station tick, geometric mode, lockstep."""
+    sc = load_scenario(SCEN, ["scenario.clock=lockstep", f'slave.options.solver="{solver}"'])
     s = DualArmSlave(sc)
     wp = np.array(sc.master.operator.waypoints)
     servo_step = s.servo.step
@@ -141,7 +137,7 @@ def main() -> None:
 
     s.servo.step = timed  # type: ignore[method-assign]
     tick = []
-    n = int(round(a.duration / s.dt))
+    n = int(round(duration / s.dt))
     for k in range(n):
         t = k * s.dt
         xm = np.array([np.interp(t, wp[:, 0], wp[:, i]) for i in (1, 2, 3)])
@@ -149,14 +145,30 @@ def main() -> None:
         s.step(t, s.dt, SlaveReference(xm, np.zeros(3), np.zeros(3), np.zeros(3)), 0.0)
         tick.append(time.perf_counter() - t0)
     allc = np.concatenate([np.array(v) for v in ctl.values()]) * 1e3
-    print(f"controller step (features + QP, 14 DoF), {allc.size} ticks: p50 {np.percentile(allc, 50):.2f} ms, "
-          f"p99 {np.percentile(allc, 99):.2f} ms (target p99 < 2 ms: {'met' if np.percentile(allc, 99) < 2 else 'NOT met'})")
+    print(f"controller step (features + QP, 14 DoF, servo QP solver {solver!r}), {allc.size} ticks: p50 "
+          f"{np.percentile(allc, 50):.2f} ms, p99 {np.percentile(allc, 99):.2f} ms "
+          f"(target p99 < 2 ms: {'met' if np.percentile(allc, 99) < 2 else 'NOT met'})")
     for st, v in ctl.items():
         v = np.array(v) * 1e3
         print(f"  in {st}: {v.size} ticks, p50 {np.percentile(v, 50):.2f} ms, p99 {np.percentile(v, 99):.2f} ms")
     tk = np.array(tick) * 1e3
     print(f"station tick (controller + plant + mj_ray judge + logs): p50 {np.percentile(tk, 50):.2f} ms, "
           f"p99 {np.percentile(tk, 99):.2f} ms (period {s.dt * 1e3:.0f} ms)")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--duration", type=float, default=8.0)
+    ap.add_argument("--realtime-only", action="store_true", help="only the real-time render-mode runs")
+    ap.add_argument("--solvers", default="piqp,daqp",
+                    help="servo QP solvers (slave.options.solver) of the controller-step runs, side by side")
+    a = ap.parse_args()
+    if a.realtime_only:
+        bench_realtime(a.duration, worker=True)
+        bench_realtime(a.duration, worker=False)
+        return
+    for solver in [x for x in a.solvers.split(",") if x]:
+        bench_controller(a.duration, solver)
     bench_render(a.duration)
     bench_realtime(a.duration, worker=True)
     bench_realtime(a.duration, worker=False)

@@ -38,7 +38,9 @@ clearance rows of the camera and the tool from the occluder, :mod:`~teleop.commo
 in the render mode from the PnP estimate, grown by its error bound, :meth:`DualArmSlave._robust_bounds`), ``occluder_quadrant`` ("auto" | "tl" | "tr" | "bl" |
 "br": where S_O pushes the occluder's centroid; "auto", the default: the free quadrant on
 the table's side of the image, :meth:`DualArmSlave._table_quadrant`), ``goal_radius`` [m] (reached when the
-tool is this close to the goal's top), ``solver``, ``operator`` ("script" | "image", below).
+tool is this close to the goal's top), ``solver`` (the servo QP's solver: "piqp", the default, or "daqp"
+(DAQP's active-set solver called directly, about a third of PIQP's time; not the golden
+logs' solver), or another solver qpsolvers finds), ``operator`` ("script" | "image", below).
 
 The simulated operator, ``operator``: ``"script"`` (default) maps the master's scripted
 displacement as it is (open loop: the script is written for one run, a camera moved
@@ -161,6 +163,14 @@ _KNOWN = {"camera_roll", "camera_base", "tool_base", "q0", "velocity_scale", "go
           "approach_slowdown", "clearance", "detector_error", "rate_source", "rate_gate", "rate_hold", "operator_behind"}
 
 
+def _servo_solvers() -> tuple[str, ...]:
+    """The names ``slave.options.solver`` takes: PIQP and DAQP called directly, and the other
+    solvers qpsolvers finds installed."""
+    import qpsolvers
+
+    return tuple(dict.fromkeys(("piqp", "daqp", *qpsolvers.available_solvers)))
+
+
 class DualArmSlave(SlaveStation):
     """The chapter-5 slave (module docstring).
 
@@ -257,7 +267,7 @@ class DualArmSlave(SlaveStation):
         self.rate_hold = number(o.get("rate_hold", 1.0), f"{key}.rate_hold", lo=0.0)
         self._rate_held = (0.0, 0.0)
         self.goal_radius = number(o.get("goal_radius", 0.04), f"{key}.goal_radius", lo=0.0, lo_open=True)
-        solver = o.get("solver", "piqp")
+        solver = choice(o.get("solver", "piqp"), f"{key}.solver", _servo_solvers())
         self.operator = choice(o.get("operator", "script"), f"{key}.operator", ("script", "image"))
         self.slowdown = number(o.get("approach_slowdown", 0.05), f"{key}.approach_slowdown", lo=0.0, lo_open=True)
         #: [[t0, t1], ...]: when the image operator tries to bring the tool behind the occluder

@@ -164,6 +164,19 @@ def test_table_quadrant_follows_world_down_in_the_image():
     assert s._table_quadrant(cam(0.30, -0.27)) == "br"     # first episode: the larger score
 
 
+def test_config_b_with_the_daqp_servo_solver_takes_the_same_course(runs):
+    """``solver = "daqp"`` (DAQP's active-set solver called directly, not the golden logs'
+    PIQP): the same states, no occluded frame, the goal at the same time (measured: the
+    same to the millisecond, the closest distance to the goal within 1e-7 m)."""
+    (v_p, vis_p), _ = runs["B"]
+    v, vis = _run(SCEN / CONFIGS["B"], ['slave.options.solver="daqp"'])
+    assert v["states_visited"] == STATES["B"]
+    assert v["occluded_frames"] == 0 and v["fov_violations"] == 0 and v["goal_reached"]
+    assert abs(v["time_to_goal_s"] - v_p["time_to_goal_s"]) <= 0.02
+    assert abs(v["min_goal_distance_m"] - v_p["min_goal_distance_m"]) <= 1e-4
+    assert not np.array_equal(vis["goal_distance"], vis_p["goal_distance"])  # another solver did run: other bits
+
+
 @pytest.mark.parametrize("seed", [2, 3])
 def test_nominal_reach_with_the_image_operator_is_robust_to_the_seed(seed):
     """The nominal reach (seed 1 in test_dual_arm.py) with other feature-noise draws: the
@@ -184,6 +197,7 @@ def test_nominal_reach_with_the_image_operator_is_robust_to_the_seed(seed):
     ("slave.options.operator_behind=[[2.0,1.0]]", "slave.options.operator_behind"),
     ("slave.options.operator_behind=[[1.0,3.0],[2.0,4.0]]", "slave.options.operator_behind"),
     ("slave.options.operator_behind=[1.0,2.0]", "slave.options.operator_behind[0]"),
+    ('slave.options.solver="cplex"', "slave.options.solver"),
 ])
 def test_bad_new_options_name_their_key(override, key):
     from teleop.common.errors import ConfigError

@@ -2,8 +2,8 @@
 
 An alternative to the cascade of :func:`~teleop.common.control.hqp.solve_hierarchy`
 for the same :class:`~teleop.common.control.hqp.Level` lists (thesis (2.2)-(2.3),
-(3.65)-(3.67)): DAQP (Arnström, Bemporad, Axehill, "A dual active-set solver for
-embedded quadratic programming", and its hierarchical mode ``daqp_hiqp``) minimises
+(3.65)-(3.67)): DAQP (Arnström, Bemporad and Axehill's dual active-set solver for small
+dense QPs, in its hierarchical mode ``daqp_hiqp``) minimises
 the violation of prioritised soft constraint levels one after the other in a single
 active-set run, fixing each level's optimal slack before the next (the freezing of
 (2.3c)), and returns the least-norm point of the last level's optimal set.
@@ -28,13 +28,15 @@ the soft rows at their optimal slack). What is not the cascade's:
   ``ρ ||z||² + ||w||²`` (``rho_soft`` ρ = 1e-7, on the lifted z) where the cascade adds
   ``ε ||x||²`` (the MPSMC's ε = 1e-6), and the point returned is the least-norm one of
   the last level's optimal set. On the MPSMC's QP ticks the two agree to ~1e-6 relative
-  (``tests/test_lexqp.py``) except where the cascade holds an inequality whose
+  at p50, within 1e-4 on at least 95 % of the ticks (``tests/test_lexqp.py``), except where the cascade holds an inequality whose
   multiplier only its ε term made positive: there it keeps a torque row active that
   the lower levels did not need, and DAQP's lower-level cost is lower (426.9 against
   725.5 on one tick of the 4-DoF arm).
 * no multipliers: ``LevelResult.duals`` is empty (DAQP's hierarchical mode returns
   the slacks, not the levels' multipliers). The force rendering of chapter 2 needs
   the cascade's (2.17).
+* one x: every ``LevelResult.x`` is the final solution (the cascade keeps each
+  level's own).
 * hard constraints on the first level only (every constraint the MPSMC builds is
   there); a constraint on a lower level is a :class:`QPError`.
 
