@@ -81,6 +81,25 @@ def test_infeasible_hard_rows_are_reported_like_the_cascade() -> None:
     assert [lv.status for lv in casc.levels] == ["infeasible", "skipped"]
 
 
+def test_an_optimal_exit_that_breaks_a_hard_row_goes_to_the_cascade() -> None:
+    """DAQP's answer is checked, not trusted: a z that breaks a limit row is handed over."""
+    lex = LexicographicHQP()
+    real = lex._solve
+
+    def off_by_one(*args, **kw):
+        z, fval, flag, info = real(*args, **kw)
+        z = z.copy()
+        z[0] += 1.0  # x = 2 breaks x <= 1
+        return z, fval, flag, info
+
+    lex._solve = off_by_one
+    lv0 = Level([_ls([[1.0]], [3.0])], [Inequality(np.array([[1.0]]), np.array([1.0]), "cap")])
+    res = lex.solve([lv0], 1)
+    assert lex.handed_over == 1
+    assert "solved by the cascade" in res.levels[0].detail
+    assert res.success and res.x[0] == pytest.approx(1.0, abs=1e-7)
+
+
 def test_malformed_hierarchies_are_refused() -> None:
     with pytest.raises(QPError, match="empty"):
         solve_lexicographic([], 2)

@@ -40,10 +40,11 @@ the soft rows at their optimal slack). What is not the cascade's:
 * hard constraints on the first level only (every constraint the MPSMC builds is
   there); a constraint on a lower level is a :class:`QPError`.
 
-Statuses: DAQP's exit 1 / 2 (optimal / soft-optimal): every level ``"optimal"``;
+Statuses: DAQP's exit 1 / 2 (optimal / soft-optimal), checked (:meth:`LexicographicHQP.run`:
+z finite, the hard rows held): every level ``"optimal"``;
 -1 (the hard rows are infeasible): level 0 ``"infeasible"``, the rest ``"skipped"``,
 ``x`` None, as the cascade reports it. Any other exit (iteration limit, a level DAQP
-could not solve): the hierarchy is handed to :func:`solve_hierarchy`, and the result
+could not solve, an optimal exit that fails the check): the hierarchy is handed to :func:`solve_hierarchy`, and the result
 says so in level 0's ``detail`` (counted in :attr:`LexicographicHQP.handed_over`).
 """
 
@@ -69,6 +70,30 @@ __all__ = ["LexicographicHQP", "LiftedLayout", "available", "solve_lexicographic
 _INF = 1e30  # DAQP's infinity (DAQP_INF)
 _EQ = 5  # DAQP sense: equality (DAQP_ACTIVE + DAQP_IMMUTABLE)
 _EMPTY = np.zeros(0)
+_add_reduce = np.add.reduce
+#: the flag :meth:`LexicographicHQP.run` reports for an optimal exit whose z is not
+#: finite or breaks a hard row (not one of DAQP's exit flags)
+UNVERIFIED = -100
+#: relative violation of a hard row that still counts as held (the cascade's freeze_tol)
+CHECK_TOL = 1e-7
+
+
+def _holds(lay: LiftedLayout, z: np.ndarray) -> bool:
+    """z finite, and the first level's equalities and inequalities held to CHECK_TOL of
+    their terms' size (``|G| |x| + |h|``, the scale of the rounding of ``G x − h``)."""
+    if not math.isfinite(float(_add_reduce(z))):
+        return False
+    m = lay.m_eq + lay.m_in
+    if not m:
+        return True
+    x = z[: lay.n]
+    G, h = lay.A[:m, : lay.n], lay.bu[:m]
+    r = G @ x - h
+    if lay.m_eq:
+        r[: lay.m_eq] = np.abs(r[: lay.m_eq])
+    if r.max() <= 0.0:
+        return True
+    return bool((r <= CHECK_TOL * (np.abs(G) @ np.abs(x) + np.abs(h))).all())
 
 
 def available() -> bool:
@@ -219,7 +244,7 @@ class LexicographicHQP:
             res += [LevelResult(lv.name or f"level{k}", "skipped", float("nan"), _EMPTY, {})
                     for k, lv in enumerate(levels[1:], 1)]
             return HierarchyResult(None, res, False, time.perf_counter() - t0)
-        if flag not in (1, 2) or not math.isfinite(float(np.add.reduce(z))):
+        if flag not in (1, 2):
             self.handed_over += 1
             out = solve_hierarchy(levels, n)
             lv0 = out.levels[0]
@@ -230,12 +255,21 @@ class LexicographicHQP:
         return self.result(lay, [lv.name or f"level{k}" for k, lv in enumerate(levels)], z, iters, t0)
 
     def run(self, lay: LiftedLayout) -> tuple[np.ndarray, int, int]:
-        """One DAQP call on a filled layout: (z, DAQP's exit flag, iterations)."""
+        """One DAQP call on a filled layout: (z, DAQP's exit flag, iterations).
+
+        An optimal exit (1, 2) is checked before it is returned: z finite, and the first
+        level's hard rows held to ``CHECK_TOL (|G| |x| + |h|)`` (1e-7, the cascade's
+        ``freeze_tol``); otherwise the flag is :data:`UNVERIFIED`, so that no caller takes
+        an x that breaks a limit.
+        """
         z, _, flag, info = self._solve(
             None, None, lay.A, lay.bu, lay.bl, lay.sense, break_points=lay.break_points,
             primal_tol=self.primal_tol, rho_soft=self.rho_soft,
         )
-        return z, int(flag), int(info["iterations"])
+        flag = int(flag)
+        if flag in (1, 2) and not _holds(lay, z):
+            flag = UNVERIFIED
+        return z, flag, int(info["iterations"])
 
     @staticmethod
     def result(lay: LiftedLayout, names: Sequence[str], z: np.ndarray, iterations: int, t0: float) -> HierarchyResult:

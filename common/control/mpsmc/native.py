@@ -36,7 +36,6 @@ impedances, weights and limits are packed when the controller is built (and agai
 
 from __future__ import annotations
 
-import math
 import time
 
 import numpy as np
@@ -199,8 +198,8 @@ class NativeKernel:
         qp_status = ctrl._closed_form_status
         if r == 2 and self._lay is not None:  # a limit row fails: the lifted hierarchy is filled
             z, flag, iters = self._lex.run(self._lay)
-            if flag != 1 and flag != 2 or not math.isfinite(z[: ctrl.nv].sum()):
-                return None  # infeasible or unsolved: the numpy tick (relaxed retry, fallback)
+            if flag != 1 and flag != 2:  # infeasible, unsolved or unverified (lexqp.run)
+                return None  # the numpy tick (relaxed retry, the cascade, fallback)
             r = self._k.finish(z[: ctrl.nv], ctrl._nominal.value, ctrl._sta.integral, *res_int)
             qp = self._lex.result(self._lay, self._names, z, iters, t_k)
             qp_status = ("optimal",) * len(self._names)
