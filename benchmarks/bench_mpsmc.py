@@ -124,7 +124,7 @@ def _setup_4dof_2lvl():
     return ctrl, plant, lambda k: None
 
 
-def _setup_7dof():
+def _setup_7dof(effort_scale: float = 1.0):
     true = RobotModel.panda()
     est = true.perturbed(0.2, seed=3)
     tc = np.array([0.8] * 4 + [0.4] * 3)
@@ -140,7 +140,8 @@ def _setup_7dof():
     ori.set_reference(R0)
     imp.set_reference(p0 + [0.05, 0, 0])
     ctrl = MPSMC(est, MPSMCConfig(k1=30.0, k2=200.0), [imp, [ori, jv]],
-                 [TorqueLimit(-est.effort, est.effort, 7), JointPositionLimit(est.lower, est.upper, horizon=0.2)])
+                 [TorqueLimit(-effort_scale * est.effort, effort_scale * est.effort, 7),
+                  JointPositionLimit(est.lower, est.upper, horizon=0.2)])
 
     def force(k):
         return push.force.copy()
