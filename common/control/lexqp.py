@@ -28,10 +28,13 @@ the soft rows at their optimal slack). What is not the cascade's:
   ``ρ ||z||² + ||w||²`` (``rho_soft`` ρ = 1e-7, on the lifted z) where the cascade adds
   ``ε ||x||²`` (the MPSMC's ε = 1e-6), and the point returned is the least-norm one of
   the last level's optimal set. On the MPSMC's QP ticks the two agree to ~1e-6 relative
-  at p50, within 1e-4 on at least 95 % of the ticks (``tests/test_lexqp.py``), except where the cascade holds an inequality whose
-  multiplier only its ε term made positive: there it keeps a torque row active that
-  the lower levels did not need, and DAQP's lower-level cost is lower (426.9 against
-  725.5 on one tick of the 4-DoF arm).
+  at p50, within 1e-4 on at least 95 % of the ticks of the 4-DoF arm
+  (``tests/test_lexqp.py``). Where they differ more there, the cascade holds an
+  inequality whose multiplier only its ε term made positive: it keeps a torque row
+  active that the lower levels did not need, and DAQP's lower-level cost is lower
+  (426.9 against 725.5 on one tick). ``benchmarks/bench_lexqp.py`` counts where the two
+  differ (on the Panda with tight torque limits, 414 of 1500 hierarchies, DAQP
+  lexicographically better on 412).
 * no multipliers: ``LevelResult.duals`` is empty (DAQP's hierarchical mode returns
   the slacks, not the levels' multipliers). The force rendering of chapter 2 needs
   the cascade's (2.17).
