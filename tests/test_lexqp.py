@@ -256,3 +256,12 @@ def test_arm_option_hierarchy_is_validated() -> None:
         ArmOptions.from_table({"hierarchy": "osqp"}, "slave.options")
     assert ei.value.key == "slave.options.hierarchy"
     assert ArmOptions.from_table({"hierarchy": "daqp"}, "slave.options").hierarchy == "daqp"
+
+
+def test_the_kernel_finishes_only_a_step_that_waits_for_its_v0() -> None:
+    ctrls, plant = _planar_pair(("daqp", "daqp"), ("numpy", "native"))
+    b = ctrls[1]
+    with pytest.raises(RuntimeError, match="no step waiting"):
+        b._native._k.finish(np.zeros(4), b._nominal.value, b._sta.integral)
+    with pytest.raises(ValueError, match="bind_qp"):
+        b._native._k.bind_qp(np.zeros((3, 4)), np.zeros(3), np.zeros(3))  # fewer rows than the hierarchy's

@@ -89,8 +89,9 @@ class MPSMCConfig:
         hierarchy: how a tick that needs the QP solves (3.65)-(3.67): ``"cascade"``
             (default; one ``qp_solver`` QP per level, :func:`~teleop.common.control.hqp.solve_hierarchy`,
             the golden results) or ``"daqp"``: the whole hierarchy in one call of DAQP's
-            lexicographic active-set solver (:mod:`~teleop.common.control.lexqp`; the
-            cascade's ε → 0 limit, no multipliers; needs the ``daqp`` package).
+            lexicographic active-set solver (:mod:`~teleop.common.control.lexqp`; DAQP's
+            own small regularisation in place of ``qp_regularization``, no multipliers;
+            needs the ``daqp`` package).
     """
 
     dt: float = 0.004

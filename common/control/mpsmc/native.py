@@ -22,8 +22,9 @@ same snapshot. With ``hierarchy = "daqp"`` such a tick stays here instead: the k
 writes the lifted hierarchy of :mod:`~teleop.common.control.lexqp` (the limit rows of
 ``inequality()``, each level's objective rows and lower-task damping) into the arrays
 bound with ``bind_qp``, one DAQP call solves it, and ``finish(v_0)`` completes the tick
-(torque, residuals, state); only a hierarchy DAQP reports infeasible or unsolved goes
-to the numpy tick (and its slack-relaxed retry). Results equal the numpy path to rounding (tests/test_native_kernel.py),
+(torque, residuals, state); only a hierarchy DAQP reports infeasible or unsolved, or
+whose answer fails the check of :meth:`~teleop.common.control.lexqp.LexicographicHQP.run`,
+goes to the numpy tick (and its slack-relaxed retry). Results equal the numpy path to rounding (tests/test_native_kernel.py),
 not bit for bit: the default stays ``"numpy"``, which the lockstep golden digests pin.
 
 Supported: tasks :class:`PositionTask`, :class:`OrientationTask`, :class:`JointTask`
