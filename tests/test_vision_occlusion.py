@@ -242,3 +242,18 @@ def test_own_image_velocity_is_the_projections_rate():
     h = 1e-6
     fd = (cam.project((P + h * V - o) @ R) - cam.project((P - h * V - o) @ R)) / (2 * h)
     np.testing.assert_allclose(own_image_velocity(cam, R, o, P, V), fd, rtol=1e-6, atol=1e-5)
+
+
+def test_the_servo_qp_gives_the_same_optimum_on_piqp_and_daqp() -> None:
+    """``solve_servo_qp``: DAQP called directly (the bounds as its simple bounds, an
+    infinite one as its 1e30) agrees with PIQP on a QP with a binding row and a binding bound."""
+    from teleop.common.vision.servo import solve_servo_qp
+
+    H, f = np.diag([1.0, 2.0, 1.0]), np.array([-1.0, -1.0, 3.0])
+    G, h = np.array([[1.0, 1.0, 0.0]]), np.array([1.0])
+    lb, ub = np.array([-np.inf, -1.0, -0.5]), np.array([np.inf, 0.2, 0.5])
+    xp, xd = (solve_servo_qp(H, f, G, h, lb, ub, s) for s in ("piqp", "daqp"))
+    # min ½ xᵀHx + fᵀx: x2 at its bound 0.2, x1 + x2 <= 1 binding, x3 = -3 clipped to -0.5
+    assert np.allclose(xd, [0.8, 0.2, -0.5], atol=1e-9)
+    assert np.allclose(xp, xd, atol=1e-6)
+    assert solve_servo_qp(H, f, np.array([[1.0, 0, 0], [-1.0, 0, 0]]), np.array([-1.0, -1.0]), lb, ub, "daqp") is None

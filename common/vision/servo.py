@@ -83,12 +83,13 @@ def _solve_daqp(H: np.ndarray, f: np.ndarray, G: np.ndarray | None, h: np.ndarra
     import daqp
 
     n = f.shape[0]
+    ub, lb = np.clip(ub, -1e30, 1e30), np.clip(lb, -1e30, 1e30)  # +-inf as DAQP's infinity
     if G is None or not G.shape[0]:
         A, bu, bl = np.zeros((0, n)), ub, lb
     else:
         A = G
         bu = np.concatenate((ub, h))
-        bl = np.concatenate((lb, np.full(G.shape[0], -1e30)))  # DAQP's infinity
+        bl = np.concatenate((lb, np.full(G.shape[0], -1e30)))
     x, _, flag, _ = daqp.solve(np.ascontiguousarray(H, dtype=float), np.asarray(f, dtype=float),
                                np.ascontiguousarray(A, dtype=float), np.asarray(bu, dtype=float),
                                np.asarray(bl, dtype=float))
