@@ -79,6 +79,8 @@ _add_reduce = np.add.reduce
 UNVERIFIED = -100
 #: relative violation of a hard row that still counts as held (the cascade's freeze_tol)
 CHECK_TOL = 1e-7
+#: structures whose arrays a solver keeps (a controller sees one or a few)
+_MAX_LAYOUTS = 16
 
 
 def _holds(lay: LiftedLayout, z: np.ndarray) -> bool:
@@ -207,6 +209,8 @@ class LexicographicHQP:
         key = (n, sum(c.C.shape[0] for c in eqs), sum(c.G.shape[0] for c in ins), tuple(sizes))
         lay = self._layouts.get(key)
         if lay is None:
+            if len(self._layouts) >= _MAX_LAYOUTS:  # limits whose row count varies: keep the cache bounded
+                self._layouts.clear()
             lay = self._layouts[key] = LiftedLayout(*key)
         A, bu, bl = lay.A, lay.bu, lay.bl
         row = 0
