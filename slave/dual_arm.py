@@ -39,7 +39,7 @@ in the render mode from the PnP estimate, grown by its error bound, :meth:`DualA
 "br": where S_O pushes the occluder's centroid; "auto", the default: the free quadrant on
 the table's side of the image, :meth:`DualArmSlave._table_quadrant`), ``goal_radius`` [m] (reached when the
 tool is this close to the goal's top), ``solver`` (the servo QP's solver: "piqp", the default, or "daqp"
-(DAQP's active-set solver called directly, about a third of PIQP's time; not the golden
+(DAQP's active-set solver through qpsolvers, about a third of PIQP's time; not the golden
 logs' solver), or another solver qpsolvers finds), ``operator`` ("script" | "image", below).
 
 The simulated operator, ``operator``: ``"script"`` (default) maps the master's scripted
@@ -164,11 +164,11 @@ _KNOWN = {"camera_roll", "camera_base", "tool_base", "q0", "velocity_scale", "go
 
 
 def _servo_solvers() -> tuple[str, ...]:
-    """The names ``slave.options.solver`` takes: PIQP and DAQP called directly, and the other
-    solvers qpsolvers finds installed."""
+    """The names ``slave.options.solver`` takes: PIQP (called directly) and every solver
+    qpsolvers finds installed (``"daqp"`` among them: a dependency)."""
     import qpsolvers
 
-    return tuple(dict.fromkeys(("piqp", "daqp", *qpsolvers.available_solvers)))
+    return tuple(dict.fromkeys(("piqp", *qpsolvers.available_solvers)))
 
 
 class DualArmSlave(SlaveStation):

@@ -245,8 +245,8 @@ def test_own_image_velocity_is_the_projections_rate():
 
 
 def test_the_servo_qp_gives_the_same_optimum_on_piqp_and_daqp() -> None:
-    """``solve_servo_qp``: DAQP called directly (the bounds as its simple bounds, an
-    infinite one as its 1e30) agrees with PIQP on a QP with a binding row and a binding bound."""
+    """``solve_servo_qp``: DAQP (through qpsolvers) agrees with PIQP on a QP with a binding
+    row, a binding bound and an infinite bound, and reports an infeasible one as unsolved."""
     from teleop.common.vision.servo import solve_servo_qp
 
     H, f = np.diag([1.0, 2.0, 1.0]), np.array([-1.0, -1.0, 3.0])

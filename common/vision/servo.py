@@ -56,12 +56,11 @@ def solve_servo_qp(H: np.ndarray, f: np.ndarray, G: np.ndarray | None, h: np.nda
     """``qpsolvers.solve_qp(H, f, G, h, lb=lb, ub=ub, solver=solver)``: min ½ q̇ᵀHq̇ + fᵀq̇,
     G q̇ <= h, lb <= q̇ <= ub; None when not solved. ``"piqp"`` calls PIQP's dense solver
     as qpsolvers does (the same setup, settings and status test: the same solution) without
-    its per-call checks and wrappers (about 100 us of a 14-variable QP). ``"daqp"`` calls
-    DAQP's dual active-set solver directly (the bounds as its simple bounds, the G rows
-    below them): on the 14-variable QPs of config A, 45 us against PIQP's 155 us at p50,
-    the same solution to 1.4e-6 relative at p50 (PIQP's interior-point tolerance)."""
-    if solver == "daqp":
-        return _solve_daqp(H, f, G, h, lb, ub)
+    its per-call checks and wrappers (about 100 us of a 14-variable QP). Any other name goes
+    through qpsolvers. ``"daqp"`` (DAQP's dual active-set solver) on the QPs of config A:
+    45 us against PIQP's 155 us at p50 (side by side), the same solution to 1.4e-6 relative
+    at p50 (PIQP's interior-point tolerance); qpsolvers' wrapper adds about 1 us to DAQP's
+    own call (29 against 30 us side by side, the same bits), so there is no direct path."""
     if solver != "piqp":
         from qpsolvers import solve_qp
 
@@ -74,26 +73,6 @@ def solve_servo_qp(H: np.ndarray, f: np.ndarray, G: np.ndarray | None, h: np.nda
     qp.setup(H, f, np.zeros((0, n)), np.zeros((0,)), np.zeros((0, n)) if G is None else G, None,
              np.zeros((0,)) if h is None else h, lb, ub)
     return qp.result.x if qp.solve() == piqp.PIQP_SOLVED else None
-
-
-def _solve_daqp(H: np.ndarray, f: np.ndarray, G: np.ndarray | None, h: np.ndarray | None, lb: np.ndarray,
-                ub: np.ndarray) -> np.ndarray | None:
-    """:func:`solve_servo_qp` on DAQP: ``bupper``/``blower`` longer than A's rows give the
-    simple bounds first (DAQP's convention), then the rows ``G q̇ <= h``."""
-    import daqp
-
-    n = f.shape[0]
-    ub, lb = np.clip(ub, -1e30, 1e30), np.clip(lb, -1e30, 1e30)  # +-inf as DAQP's infinity
-    if G is None or not G.shape[0]:
-        A, bu, bl = np.zeros((0, n)), ub, lb
-    else:
-        A = G
-        bu = np.concatenate((ub, h))
-        bl = np.concatenate((lb, np.full(G.shape[0], -1e30)))
-    x, _, flag, _ = daqp.solve(np.ascontiguousarray(H, dtype=float), np.asarray(f, dtype=float),
-                               np.ascontiguousarray(A, dtype=float), np.asarray(bu, dtype=float),
-                               np.asarray(bl, dtype=float))
-    return x if flag in (1, 2) and np.all(np.isfinite(x)) else None
 
 
 @dataclass(frozen=True)

@@ -177,12 +177,7 @@ class MPSMC:
             pass
         self._lex = None
         if config.hierarchy == "daqp":  # fail here, not at the first QP tick
-            from teleop.common.control.lexqp import LexicographicHQP
-
-            try:
-                self._lex = LexicographicHQP()
-            except QPError as exc:
-                raise ConfigError("hierarchy", str(exc)) from exc
+            self._lexqp()
         self._sta = SuperTwisting(config.k1, config.k2, nv, config.dt, config.unit_eps, config.smc_law)
         self._nominal = NominalVelocity(nv, config.dt)
         self._predictor = (
@@ -468,13 +463,20 @@ class MPSMC:
 
     def _hqp(self, levels: list[Level]) -> HierarchyResult:
         if self.config.hierarchy == "daqp":
-            lex = self._lex
-            if lex is None:  # a config replaced after construction
-                from teleop.common.control.lexqp import LexicographicHQP
-
-                lex = self._lex = LexicographicHQP()
-            return lex.solve(levels, self.nv)
+            return self._lexqp().solve(levels, self.nv)
         return solve_hierarchy(levels, self.nv, solver=self.config.qp_solver, regularization=self.config.qp_regularization)
+
+    def _lexqp(self):
+        """The DAQP hierarchy solver of ``hierarchy = "daqp"``, made on first use (also for a
+        config replaced after construction); ConfigError("hierarchy") without daqp."""
+        if self._lex is None:
+            from teleop.common.control.lexqp import LexicographicHQP
+
+            try:
+                self._lex = LexicographicHQP()
+            except QPError as exc:
+                raise ConfigError("hierarchy", str(exc)) from exc
+        return self._lex
 
     def _closed_form(self, terms: list[list[TaskTerms]]) -> np.ndarray:
         """The hierarchy without inequalities, in closed form (3.64)/(2.1).

@@ -162,9 +162,9 @@ class NativeKernel:
         self.qp_ticks = 0
         self._lex = self._lay = None
         if cfg.hierarchy == "daqp":
-            from teleop.common.control.lexqp import LexicographicHQP, LiftedLayout
+            from teleop.common.control.lexqp import LiftedLayout
 
-            self._lex = ctrl._lex if ctrl._lex is not None else LexicographicHQP()
+            self._lex = ctrl._lexqp()
             damp = nv if cfg.lower_task_damping > 0 else 0
             sizes = tuple((sum(t.dim for t in g) + (damp if li > 0 else 0), 0) for li, g in enumerate(ctrl.levels))
             self._lay = LiftedLayout(nv, 0, 2 * nv * len(ctrl.limits), sizes)
