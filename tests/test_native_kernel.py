@@ -129,6 +129,32 @@ def test_limit_ticks_run_the_numpy_cascade() -> None:
     assert 0 < qp < n
 
 
+def test_kernel_reads_pinocchios_inertia_in_place_as_the_symmetric_copy() -> None:
+    """The tick hands the kernel pinocchio's own data.M (column-major, upper triangle only);
+    a twin controller handed compute()'s symmetric C-ordered copy instead gives the same
+    bits on every tick (the kernel's symmetrisation is compute()'s)."""
+    (_, a), plant, push = _panda_pair()
+    (_, b), _, _ = _panda_pair()
+    views = b.model.compute_views
+
+    def copied(q, v, fids):
+        qv, vv, M, h, frames = views(q, v, fids)
+        full = np.triu(np.asarray(M))
+        return qv, vv, np.ascontiguousarray(full + np.triu(full, 1).T), h.copy(), frames
+
+    b.model.compute_views = copied
+    for k in range(150):
+        q, v = plant.q, plant.v
+        f = push.force.copy()
+        oa = a.step(q, v, f_ext=f)
+        ob = b.step(q, v, f_ext=f)
+        for name in ("tau", "tau_requested", "v0", "v_smc", "sigma_q"):
+            np.testing.assert_array_equal(getattr(oa, name), getattr(ob, name), err_msg=f"{k} {name}")
+        plant.step(oa.tau)
+    assert not np.asarray(a.model._data.M).flags.c_contiguous  # the in-place path really ran
+    assert a._native.ticks == b._native.ticks == 150
+
+
 def test_native_state_matches_after_a_run() -> None:
     ctrls, plant, push = _panda_pair()
     _run_pair(ctrls, plant, push, 200)

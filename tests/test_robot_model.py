@@ -149,6 +149,36 @@ def test_frame_pose_jacobian_is_compute_without_dynamics(robot: RobotModel) -> N
         robot.frame_pose_jacobian(np.full(robot.nq, np.nan), robot.ee_frame)
 
 
+def test_compute_views_are_compute_read_in_place(robot: RobotModel) -> None:
+    """The native tick's path: pinocchio's data read in place gives compute()'s bits (B(q)
+    from its upper triangle), and snapshot() right after is the snapshot compute() gives."""
+    frames = [robot.ee_frame, *robot.extra_frames]
+    fids = tuple(robot.frame_id(f) for f in frames)
+    assert robot.frame_id(None) == fids[0]
+    for q, v in _states(robot, 13, 4):
+        k = robot.compute(q, v)
+        qv, vv, M, h, views = robot.compute_views(q, v, fids)
+        assert qv is not q and vv is not v
+        np.testing.assert_array_equal(qv, q)
+        upper = np.triu(np.asarray(M))
+        np.testing.assert_array_equal(upper + np.triu(upper, 1).T, k.M)
+        np.testing.assert_array_equal(h, k.h)
+        for f, (R, p, J, a, w) in zip(frames, views, strict=True):
+            for x, y in zip((R, p, J, a, w), k._frame(f), strict=True):
+                np.testing.assert_array_equal(x, y)
+        s = robot.snapshot(qv, vv)
+        for name in ("q", "v", "M", "h", "g"):
+            np.testing.assert_array_equal(getattr(s, name), getattr(k, name))
+        assert s.frames == k.frames
+        for f in frames:
+            for x, y in zip(s._frame(f), k._frame(f), strict=True):
+                np.testing.assert_array_equal(x, y)
+    with pytest.raises(ModelError, match="v"):
+        robot.compute_views(q, np.full(robot.nv, np.inf), fids)
+    with pytest.raises(ModelError, match="nope"):
+        robot.frame_id("nope")
+
+
 # -------------------------------------------------------------------- dynamics
 def test_mass_matrix_symmetric_positive_definite(robot: RobotModel) -> None:
     for q, v in _states(robot, 6):

@@ -380,15 +380,73 @@ class RobotModel:
         """
         q = _vector(q, self.nq, "q")
         v = _vector(v, self.nv, "v")
-        model, data = self._model, self._data
         # computeAllTerms also fills data.g (generalized gravity) and data.a (the
         # spatial accelerations at zero joint acceleration, i.e. the J̇q̇ pass)
-        pin.computeAllTerms(model, data, q, v)
+        pin.computeAllTerms(self._model, self._data, q, v)
         self._stamp += 1
+        return self._snapshot_of_data(q, v)
+
+    def _snapshot_of_data(self, q: np.ndarray, v: np.ndarray) -> Kinematics:
+        """The :class:`Kinematics` of what ``computeAllTerms`` left in ``self._data`` for
+        the validated ``q``, ``v`` (owned by the snapshot)."""
+        data = self._data
         M = np.array(data.M, order="C")  # data.M is a view into pinocchio's memory: copy
         np.copyto(M, M.T, where=self._lower)  # symmetric from the upper triangle
         frames = {f: self._read_frame(data, fid, v) for f, fid in self._frame_items}
         return _snapshot(self, self._stamp, q, v, M, np.array(data.nle), np.array(data.g), frames)
+
+    def compute_views(
+        self, q: np.ndarray, v: np.ndarray, frame_ids: tuple[int, ...]
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[tuple[np.ndarray, ...]]]:
+        """The terms of :meth:`compute` as views into pinocchio's data, for one compiled
+        call that reads them at once (the MPSMC's native tick): no snapshot, no copies.
+
+        Runs the same ``computeAllTerms`` as :meth:`compute`, so that :meth:`snapshot`
+        right after gives the :class:`Kinematics` :meth:`compute` would have (the same
+        bits). The views are valid until the next computation on this model.
+
+        Args:
+            q: joint positions, shape (nq,).
+            v: joint velocities, shape (nv,).
+            frame_ids: the frames to read, as :meth:`frame_id` gives them.
+
+        Returns:
+            ``(q, v, M, h, frames)``: the validated copies of q and v, B(q) as pinocchio
+            holds it (column-major, only its upper triangle filled), n(q, v), and per
+            frame ``(R, p, J, J̇q̇, J v)`` as in the snapshot's frames.
+
+        Raises:
+            ModelError: wrong shape or non-finite value.
+        """
+        q = _vector(q, self.nq, "q")
+        v = _vector(v, self.nv, "v")
+        model, data = self._model, self._data
+        pin.computeAllTerms(model, data, q, v)
+        self._stamp += 1
+        frames = []
+        for fid in frame_ids:
+            oMf = pin.updateFramePlacement(model, data, fid)
+            J = pin.getFrameJacobian(model, data, fid, _LWA)
+            frames.append((oMf.rotation, oMf.translation, J,
+                           pin.getFrameClassicalAcceleration(model, data, fid, _LWA).vector, J @ v))
+        return q, v, data.M, data.nle, frames
+
+    def snapshot(self, q: np.ndarray, v: np.ndarray) -> Kinematics:
+        """The :class:`Kinematics` of the latest :meth:`compute_views` (whose validated
+        ``q``, ``v`` are passed back): what :meth:`compute` would have returned."""
+        return self._snapshot_of_data(q, v)
+
+    def frame_id(self, frame: str | None) -> int:
+        """Pinocchio's id of a frame (``None``: the ee frame).
+
+        Raises:
+            ModelError: a frame not in the model.
+        """
+        name = self.ee_frame if frame is None else frame
+        if not self._model.existFrame(name):
+            known = [fr.name for fr in self._model.frames]
+            raise ModelError(f"frame {name!r} not in model {self.name!r}; frames: {known}")
+        return int(self._model.getFrameId(name))
 
     def _read_frame(
         self, data: pin.Data, fid: int, v: np.ndarray

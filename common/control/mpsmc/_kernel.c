@@ -85,6 +85,8 @@ typedef struct {
     /* the terms of a tick whose limit row failed, for finish() */
     int sv_valid;
     double sv_M[MAXNV * MAXNV], sv_bias[MAXNV], sv_vsmc[MAXNV], sv_u[MAXNV], sv_s[MAXNV];
+    /* B(q) made symmetric from pinocchio's column-major upper triangle (step's M) */
+    double Msym[MAXNV * MAXNV];
 } Kernel;
 
 /* ------------------------------------------------------------------ arrays */
@@ -108,6 +110,23 @@ static double *get(Bufs *B, PyObject *o, Py_ssize_t len, int writable, const cha
         return NULL;
     }
     return (double *)PyArray_DATA((PyArrayObject *)o);
+}
+
+/* B(q) of step's first argument: a C-contiguous (nv, nv) array as it is (RobotModel.compute's
+ * symmetric copy), or pinocchio's own data.M (RobotModel.compute_views: Fortran-ordered, only
+ * the upper triangle filled) made symmetric from that triangle into the kernel's workspace, as
+ * compute() makes its copy (np.copyto(M, M.T, where=lower)): the same numbers either way. */
+static double *get_inertia(Kernel *K, PyObject *o) {
+    const int nv = K->nv;
+    if (PyArray_Check(o) && PyArray_TYPE((PyArrayObject *)o) == NPY_DOUBLE && PyArray_NDIM((PyArrayObject *)o) == 2 &&
+        PyArray_DIM((PyArrayObject *)o, 0) == nv && PyArray_DIM((PyArrayObject *)o, 1) == nv &&
+        !PyArray_IS_C_CONTIGUOUS((PyArrayObject *)o) && PyArray_IS_F_CONTIGUOUS((PyArrayObject *)o)) {
+        const double *F = (const double *)PyArray_DATA((PyArrayObject *)o); /* F[c * nv + r] = B[r][c] */
+        for (int i = 0; i < nv; i++)
+            for (int j = 0; j < nv; j++) K->Msym[i * nv + j] = i <= j ? F[j * nv + i] : F[i * nv + j];
+        return K->Msym;
+    }
+    return get(NULL, o, (Py_ssize_t)nv * nv, 0, "M");
 }
 
 static PyObject *new_vector(int n) {
@@ -414,6 +433,7 @@ fail:
 /*
  * step(M, h, qe, ve, v_sigma, f_meas, qdot0, int_u, <per task: res_int, inputs...>)
  *
+ * M: B(q), C-contiguous and symmetric, or pinocchio's data.M itself (see get_inertia).
  * inputs of a position task:    p (3), J (6 nv), Jdot_qdot (6), J v (6), x_r, xd_r, xdd_r, F (m each)
  * inputs of an orientation task: log3(R R_r^T) (3), J, Jdot_qdot, J v, omega_r (3), omega_dot_r (3), F (m)
  * inputs of a joint task:        q_r, qd_r, qdd_r, F (m each)
@@ -436,8 +456,8 @@ static PyObject *Kernel_step(Kernel *self, PyObject *const *args, Py_ssize_t nar
     const Task *T0 = &self->task[0];
     PyObject *outs[5 + 3 * MAXT] = {NULL};
     int saturated = 0;
-    double *M = get(&B, args[a++], nv * nv, 0, "M"), *h, *qe, *ve, *vs, *fm, *q0d, *iu;
-    if (!M) goto fail;
+    double *M, *h, *qe, *ve, *vs, *fm, *q0d, *iu;
+    if (!(M = get_inertia(self, args[a++]))) goto fail;
     if (!(h = get(&B, args[a++], nv, 0, "h"))) goto fail;
     if (!(qe = get(&B, args[a++], nv, 0, "q"))) goto fail;
     if (!(ve = get(&B, args[a++], nv, 0, "v"))) goto fail;

@@ -52,6 +52,7 @@ from teleop.common.control.mpsmc.sliding import (
     null_space_sum,
 )
 from teleop.common.control.mpsmc.tasks import JointTask, Task, TaskTerms
+from teleop.common.control.robot_model import Kinematics
 from teleop.common.errors import ConfigError, QPError
 
 __all__ = ["MPSMC", "STATUSES", "ControlOutput"]
@@ -299,11 +300,12 @@ class MPSMC:
         else:
             qe, ve, v_sigma = q, v, v
             t_eval = self._t
-        kin = self.model.compute(qe, ve)
         if cfg.kernel == "native" and cfg.closed_form_fast_path:
-            out = self._native_tick(q, v, ve, v_sigma, t_eval, kin, f_meas, t_start)
+            out, kin = self._native_tick(qe, ve, v_sigma, t_eval, f_meas, t_start)
             if out is not None:
                 return out
+        else:
+            kin = self.model.compute(qe, ve)
         return self._tick(q, v, ve, v_sigma, t_eval, kin, f_meas, t_start)
 
     def _tick(
@@ -395,18 +397,19 @@ class MPSMC:
         )
 
     def _native_tick(
-        self, q: np.ndarray, v: np.ndarray, ve: np.ndarray, v_sigma: np.ndarray, t_eval: float, kin,
-        f_meas: np.ndarray, t_start: float,
-    ) -> ControlOutput | None:
-        """The closed-form tick in one compiled call (``kernel = "native"``); None when the
-        closed form is not finite or fails a limit row (then :meth:`_tick` runs the QP
-        cascade from the same snapshot; the kernel has changed no state)."""
+        self, qe: np.ndarray, ve: np.ndarray, v_sigma: np.ndarray, t_eval: float, f_meas: np.ndarray,
+        t_start: float,
+    ) -> tuple[ControlOutput | None, Kinematics | None]:
+        """The closed-form tick in one compiled call (``kernel = "native"``), from the model's
+        terms at (qe, ve): ``(output, None)``, or ``(None, kin)`` when the closed form is not
+        finite or fails a limit row that DAQP did not settle (then :meth:`_tick` runs the QP
+        cascade from ``kin``, the snapshot of the same terms; the kernel has changed no state)."""
         nat = self._native
         if nat is None or nat.config is not self.config or nat.limits is not self.limits:
             from teleop.common.control.mpsmc.native import NativeKernel
 
             nat = self._native = NativeKernel(self)
-        return nat.tick(self, q, v, ve, v_sigma, t_eval, kin, f_meas, t_start)
+        return nat.tick(self, qe, ve, v_sigma, t_eval, f_meas, t_start)
 
     # ---------------------------------------------------------------- helpers
     def _task_manifold(self, terms: list[list[TaskTerms]], delta: np.ndarray) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:

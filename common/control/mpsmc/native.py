@@ -45,7 +45,7 @@ from teleop.common.control.mpsmc.controller import ControlOutput
 from teleop.common.control.mpsmc.controller import log as _log
 from teleop.common.control.mpsmc.limits import JointPositionLimit, TorqueLimit
 from teleop.common.control.mpsmc.tasks import JointTask, OrientationTask, PositionTask
-from teleop.common.control.robot_model import Kinematics, RobotModel
+from teleop.common.control.robot_model import RobotModel
 from teleop.common.errors import ConfigError
 
 __all__ = ["NativeKernel", "available"]
@@ -155,6 +155,11 @@ class NativeKernel:
         self.config = cfg
         self.limits = ctrl.limits
         self._tasks = tuple((t, _KINDS[type(t)]) for t in ctrl.tasks)
+        # the frames the tasks read, each once (RobotModel.compute_views), and each task's index
+        names = list(dict.fromkeys(t.frame for t, kind in self._tasks if kind != 2))
+        self._model = ctrl.model
+        self._fids = tuple(ctrl.model.frame_id(f) for f in names)
+        self._frame_of = tuple(names.index(t.frame) if kind != 2 else -1 for t, kind in self._tasks)
         self._dims = tuple(t.dim for t in ctrl.tasks)
         #: ticks this kernel computed (the others ran the numpy tick)
         self.ticks = 0
@@ -173,24 +178,31 @@ class NativeKernel:
                 raise ConfigError("kernel", f"native QP layout mismatch: {self._k.qp_rows} rows")
             self._names = tuple("+".join(t.name for t in g) for g in ctrl.levels)
 
-    def tick(self, ctrl, q, v, ve, v_sigma, t_eval, kin, f_meas, t_start):
-        """One closed-form tick; the ControlOutput, or None to run the numpy tick.
+    def tick(self, ctrl, qe_in, ve_in, v_sigma, t_eval, f_meas, t_start):
+        """One closed-form tick at the (measured or predicted) state ``qe_in``, ``ve_in``.
 
-        Same arguments as the controller's ``_tick``; on success it also advances the
-        controller's clock, status counts and predictor, as ``_tick`` does.
+        Computes the model's terms (:meth:`RobotModel.compute_views`: pinocchio's data read
+        in place, no snapshot) and runs the kernel on them. Returns ``(ControlOutput,
+        None)``, having advanced the controller's clock, status counts and predictor as
+        ``_tick`` does; or ``(None, kin)`` to run the numpy tick on ``kin``, the snapshot
+        of the same terms (the kernel has changed no state).
+
+        Raises:
+            ModelError: non-finite or mis-shaped state.
         """
-        if type(kin) is not Kinematics:
-            return None
+        model = self._model
+        qe, ve, M, h, frames = model.compute_views(qe_in, ve_in, self._fids)
         t_k = time.perf_counter()
-        args = [kin.M, kin.h, kin.q, kin.v, v_sigma, f_meas, ctrl._nominal.value, ctrl._sta.integral]
+        args = [M, h, qe, ve, v_sigma, f_meas, ctrl._nominal.value, ctrl._sta.integral]
         res_int = ctrl._res_int
+        frame_of = self._frame_of
         for k, (task, kind) in enumerate(self._tasks):
             ref = task._reference_at(t_eval)
             if kind == 0:
-                _, p, J, a, pd = kin._frame(task.frame)
+                _, p, J, a, pd = frames[frame_of[k]]
                 args += (res_int[k], p, J, a, pd, ref[0], ref[1], ref[2], task._force)
             elif kind == 1:
-                R, _, J, a, w = kin._frame(task.frame)
+                R, _, J, a, w = frames[frame_of[k]]
                 args += (res_int[k], pin.log3(R @ ref[0].T), J, a, w, ref[1], ref[2], task._force)
             else:
                 args += (res_int[k], ref[0], ref[1], ref[2], task._force)
@@ -200,13 +212,13 @@ class NativeKernel:
         if r == 2 and self._lay is not None:  # a limit row fails: the lifted hierarchy is filled
             z, flag, iters = self._lex.run(self._lay)
             if flag != 1 and flag != 2:  # infeasible, unsolved or unverified (lexqp.run)
-                return None  # the numpy tick (relaxed retry, the cascade, fallback)
+                return None, model.snapshot(qe, ve)  # the numpy tick (relaxed retry, the cascade, fallback)
             r = self._k.finish(z[: ctrl.nv], ctrl._nominal.value, ctrl._sta.integral, *res_int)
             qp = self._lex.result(self._lay, self._names, z, iters, t_k)
             qp_status = ("optimal",) * len(self._names)
             self.qp_ticks += 1
         elif type(r) is int:  # 1: closed form not finite, 2: a limit row fails
-            return None
+            return None, model.snapshot(qe, ve)
         t_qp = time.perf_counter()
         cfg = ctrl.config
         saturated, tau, tau_req, v0, v_smc, s, res, err, s0 = r
@@ -228,4 +240,4 @@ class NativeKernel:
             # the kernel fuses the sliding mode and the closed form: both are under "qp"
             timings={"model": t_k - t_start, "sliding": 0.0, "qp": t_qp - t_k, "total": t_end - t_start},
             message="",
-        )
+        ), None
