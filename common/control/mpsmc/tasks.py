@@ -145,9 +145,11 @@ class Task(ABC):
         if force is None:
             self._force = np.zeros(self.dim)
             return
-        f = np.asarray(force, dtype=float).reshape(-1)
+        f = np.asarray(force, dtype=float)
+        if f.ndim != 1:
+            f = f.reshape(-1)
         # a finite sum implies finite entries; the entry-wise test only otherwise
-        if f.shape != (self.dim,) or not (math.isfinite(f.sum()) or np.all(np.isfinite(f))):
+        if f.shape != (self.dim,) or not (math.isfinite(_add_reduce(f)) or np.all(np.isfinite(f))):
             raise ConfigError(f"{self.name}.force", f"must be finite with shape ({self.dim},), got {force!r}")
         self._force = f
 
