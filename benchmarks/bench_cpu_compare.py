@@ -19,7 +19,7 @@ this checkout comes after it on the import path). The benchmark scripts themselv
 this checkout's in both cases.
 
 Run:  ``.venv/bin/python benchmarks/bench_cpu_compare.py [--baseline main] [--rounds 3] [--ticks 1200]
-[--kernels numpy,native] [--components]`` (``--components``: the per-part CPU table of
+[--kernels numpy,native] [--components] [--plant-kernel native]`` (``--components``: the per-part CPU table of
 ``bench_arm.py --components`` for both versions).
 """
 
@@ -117,17 +117,19 @@ def _export(rev: str, dest: Path) -> Path:
     shutil.copytree(src / "apps", pkg)
     for name, folder in PACKAGES.items():
         shutil.copytree(src / folder, pkg / name)
-    # the compiled MPSMC tick is a build product, not in git: reuse this checkout's
-    # where the revision's C source is the same (else ``kernel="native"`` is refused there)
-    kernel = Path("common/control/mpsmc")
-    if (src / kernel / "_kernel.c").is_file() and (src / kernel / "_kernel.c").read_bytes() == (ROOT / kernel / "_kernel.c").read_bytes():
-        for so in (ROOT / kernel).glob("_kernel*.so"):
-            shutil.copy2(so, pkg / "common" / "control" / "mpsmc" / so.name)
+    # the compiled MPSMC tick and plant period are build products, not in git: the
+    # revision's own C sources are built with its setup.py (else ``kernel="native"`` is
+    # refused there, or would run this checkout's kernel)
+    if (src / "setup.py").is_file():
+        subprocess.run([sys.executable, "setup.py", "-q", "build_ext", "--inplace"], cwd=src, check=True,
+                       capture_output=True)
+        for so in src.glob("common/**/_*.so"):
+            shutil.copy2(so, pkg / so.relative_to(src))
     return dest / "pkg"
 
 
 def _run(label: str, pythonpath: str | None, ticks: int, arm_ticks: int, kernels: str = "numpy,native",
-         components: bool = False, mpsmc: bool = True) -> None:
+         components: bool = False, mpsmc: bool = True, plant_kernel: str = "numpy") -> None:
     env = dict(os.environ)
     env.pop("PYTHONPATH", None)
     if pythonpath:
@@ -140,7 +142,8 @@ def _run(label: str, pythonpath: str | None, ticks: int, arm_ticks: int, kernels
     subprocess.run([sys.executable, "-c", ideal], env=env, check=True)
     arm = subprocess.run(
         [sys.executable, str(ROOT / "benchmarks" / "bench_arm.py"), "--skip-realtime", "--rates", "1000",
-         "--ticks", str(arm_ticks), "--kernels", kernels] + (["--components"] if components else []),
+         "--ticks", str(arm_ticks), "--kernels", kernels]
+        + (["--components"] if components else []) + (["--plant-kernel", plant_kernel] if plant_kernel != "numpy" else []),
         env=env, check=True, capture_output=True, text=True,
     ).stdout
     keep = ("node step", "MPSMC ", "plant", "rest of node", "in process, MPSMC kernel", "CPU per tick of each",
@@ -159,15 +162,17 @@ def main() -> None:
     ap.add_argument("--kernels", default="numpy,native", help="bench_arm --kernels (default numpy,native)")
     ap.add_argument("--components", action="store_true", help="bench_arm --components: CPU per tick of each part")
     ap.add_argument("--arm-only", action="store_true", help="only bench_arm (not the three bench_mpsmc controllers)")
+    ap.add_argument("--plant-kernel", choices=("numpy", "native"), default="numpy",
+                    help="bench_arm --plant-kernel: the stations' plant period in Python (default) or compiled")
     args = ap.parse_args()
     head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
     with tempfile.TemporaryDirectory(prefix="bench_cpu_compare_") as tmp:
         base = _export(args.baseline, Path(tmp))
         for r in range(1, args.rounds + 1):
             _run(f"round {r}: baseline {args.baseline}", str(base), args.ticks, args.arm_ticks, args.kernels,
-                 args.components, not args.arm_only)
+                 args.components, not args.arm_only, args.plant_kernel)
             _run(f"round {r}: this checkout ({head} + working tree)", None, args.ticks, args.arm_ticks, args.kernels,
-                 args.components, not args.arm_only)
+                 args.components, not args.arm_only, args.plant_kernel)
 
 
 if __name__ == "__main__":
