@@ -108,8 +108,7 @@ class ArmMaster(MasterStation):
         cached = self._ref_cache
         if cached is not None and cached[0] == t:
             return cached[1]
-        ref = self.reference.axis
-        axes = [ref(t, k) for k in range(3)]
+        axes = self.reference.at(t)
         self._ref_cache = (t, axes)
         return axes
 

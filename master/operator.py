@@ -65,6 +65,25 @@ class Reference:
         p, dp = _min_jerk((t - t0) / (t1 - t0))
         return a + (b - a) * p, (b - a) * dp / (t1 - t0)
 
+    def at(self, t: float) -> list[tuple[float, float]]:
+        """:meth:`axis` of every axis at ``t``: the same numbers, with the segment and the
+        blend found once."""
+        times = self.times
+        if t <= times[0]:
+            return [(x, 0.0) for x in self.points[0]]
+        if t >= times[-1]:
+            return [(x, 0.0) for x in self.points[-1]]
+        i = self._i
+        if not (times[i] <= t < times[i + 1]):
+            i = 0
+            while t >= times[i + 1]:
+                i += 1
+            self._i = i
+        t0, t1 = times[i], times[i + 1]
+        p, dp = _min_jerk((t - t0) / (t1 - t0))
+        h = t1 - t0
+        return [(a + (b - a) * p, (b - a) * dp / h) for a, b in zip(self.points[i], self.points[i + 1])]
+
 
 class FreeMotion:
     """0.5 Hz, 5 cm sinusoid on every axis (free-space tracking)."""
@@ -82,6 +101,10 @@ class FreeMotion:
         ramp = min(1.0, s)
         phase = self.w * s + k * 0.5
         return ramp * self.a * math.sin(phase), ramp * self.a * self.w * math.cos(phase)
+
+    def at(self, t: float) -> list[tuple[float, float]]:
+        """:meth:`axis` of every axis at ``t``."""
+        return [self.axis(t, k) for k in range(self.dof)]
 
 
 def make_reference(op: OperatorConfig, env: EnvironmentConfig, dof: int) -> Reference | FreeMotion:

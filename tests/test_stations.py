@@ -61,3 +61,20 @@ def test_master_impedance_against_constant_feedback() -> None:
         m.step(k * 1e-3, 1e-3, np.array([3.0]))
     assert m.x[0] == pytest.approx(-3.0 / 300.0, rel=1e-4)
     assert m.F_h[0] == pytest.approx(3.0, rel=1e-3)  # the operator feels the force
+
+
+def test_operator_reference_at_is_axis_of_every_axis() -> None:
+    """Reference.at / FreeMotion.at (the arm master's grip, once per physics step) give
+    axis(t, k)'s bits for every axis: before, inside every segment, on the knots, after."""
+    from teleop.master.operator import FreeMotion, Reference
+
+    ref = Reference([[0.0, 0.0, 0.0, 0.0], [0.3, 0.0, 0.0, 0.0], [1.1, 0.2, -0.1, 0.05], [2.0, 0.2, -0.1, 0.05],
+                     [2.7, 0.0, 0.3, 0.0]])
+    free = FreeMotion(3, 0.25)
+    ts = [-1.0, 0.0, 0.3, 1.1, 2.0, 2.7, 5.0, *np.linspace(0.0, 3.0, 997).tolist(), 0.5, 0.1, 2.2]  # also backwards
+    for t in ts:
+        for r in (ref, free):
+            got = r.at(t)
+            want = [r.axis(t, k) for k in range(3)]
+            assert got == want, (t, r, got, want)
+            assert all(type(x) is float and type(v) is float for x, v in got)
