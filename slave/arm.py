@@ -79,8 +79,10 @@ class ArmSlave(SlaveStation):
         options = ArmOptions.from_table(scenario.slave.options, "slave.options")
         self.extra_topics: Mapping[str, Mapping[str, str]] = {"/arm": ARM_FIELDS, "/loop/arm": ARM_TIMING_FIELDS}
         w = self.wall
+        # the compiled plant period evaluates the slab itself (force_on_robot's bits)
+        slab = (1, int(w.axis), float(w.x_e), float(w.Ke), float(w.De)) if w.enabled else None
         self.core = ArmCore("slave", scenario, (imp.Ms, imp.Ds, imp.Ks), options, self.force_on_robot,
-                            wall=(w.axis, w.x_e) if w.enabled else None)
+                            wall=(w.axis, w.x_e) if w.enabled else None, native_law=slab)
         self.t = 0.0
         self.x, self.v = self.core.tcp()
         self.F = -self.core.measure(self.force_on_robot(0.0, self.x, self.v))

@@ -28,13 +28,21 @@ def _scenario(pk: str, extra: list[str] = ()):
                                f'slave.options.plant_kernel="{pk}"', *extra])
 
 
-def _slave_press(pk: str, ticks: int) -> np.ndarray:
-    """The slave arm pressed 2 cm into its slab by a ramped reference; per tick q, q', F_e, tau_f."""
+def _slave_press(pk: str, ticks: int, slab_in_c: bool = True) -> np.ndarray:
+    """The slave arm pressed 2 cm into its slab by a ramped reference; per tick q, q', F_e, tau_f.
+
+    ``slab_in_c=False``: the compiled period calls ``force_on_robot`` instead of evaluating
+    the slab from its numbers (``ForceAtTcp.native_law``)."""
+    from teleop.common.sim.plants.mujoco_plant import _NativePeriod
     from teleop.slave.arm import ArmSlave
 
     s = ArmSlave(_scenario(pk, ["slave.environment.position=0.0005"]))
     w = s.wall
     assert w.enabled
+    assert s.core.law.native_law == (1, w.axis, w.x_e, w.Ke, w.De)
+    if not slab_in_c:
+        s.core.law.native_law = None
+        s.core.plant._native = _NativePeriod(s.core.plant)
     rows = []
     for k in range(ticks):
         t = k * 1e-3
@@ -51,6 +59,24 @@ def test_slave_press_follows_the_python_plant_to_rounding():
     b = _slave_press("native", 400)
     assert np.abs(a[:, 14:17]).max() > 0.1  # it did press the slab (F_e in N, ~0.4 N here)
     np.testing.assert_allclose(b, a, rtol=0, atol=1e-9)
+
+
+def test_slab_evaluated_in_c_gives_the_python_laws_bits():
+    """The slab (3.81) as numbers in the compiled period: the same bits as the period
+    calling ArmSlave.force_on_robot at every physics step (contact force logged too)."""
+    a = _slave_press("native", 400, slab_in_c=False)
+    b = _slave_press("native", 400, slab_in_c=True)
+    assert np.abs(a[:, 14:17]).max() > 0.1
+    np.testing.assert_array_equal(b, a)
+
+
+def test_a_bad_slab_spec_is_refused():
+    true = RobotModel.panda()
+    for spec in ((2, 0, 0.0, 1e3, 1.0), (1, 3, 0.0, 1e3, 1.0), (1, 0, 0.0)):
+        tcp = ForceAtTcp(lambda t, x, v: np.zeros(3), np.zeros(3), native_law=spec)
+        p = arm_plant(true.pin_model, 0.002, sites={"ee": "panda_hand_tcp"}, environments=[tcp], kernel="native")
+        with pytest.raises((ValueError, TypeError)):
+            p.step(np.zeros(7))
 
 
 def test_master_grip_follows_the_python_plant_to_rounding():

@@ -397,8 +397,12 @@ class ForceAtTcp:
             ideal wrist force sensor reads).
     """
 
-    def __init__(self, law: Callable[[float, np.ndarray, np.ndarray], np.ndarray], origin: np.ndarray) -> None:
+    def __init__(self, law: Callable[[float, np.ndarray, np.ndarray], np.ndarray], origin: np.ndarray,
+                 native_law: tuple[int, int, float, float, float] | None = None) -> None:
         self.law = law
+        #: the same law as numbers the compiled plant period evaluates itself (no Python
+        #: call per physics step): ``(1, axis, x_e, K_e, D_e)``, the slab (3.81); or None
+        self.native_law = native_law
         self.origin = np.asarray(origin, dtype=float).copy()
         self.force = np.zeros(3)
         self._sid: int | None = None
@@ -435,10 +439,12 @@ class ForceAtTcp:
     def native_spec(self, plant: MujocoPlant) -> tuple[Callable[[float, np.ndarray, np.ndarray], np.ndarray],
                                                          np.ndarray, int, int]:
         """(law, origin, site id, body id): what the compiled plant period (``MujocoPlant(kernel="native")``)
-        needs to evaluate this force at every physics step; it sets :attr:`force` after the period."""
+        needs to evaluate this force at every physics step (:attr:`native_law` where given, else
+        the callable); it sets :attr:`force` after the period."""
         if self._sid is None:
             self._sid = plant.site_id(SITE)
-        return self.law, self.origin, self._sid, int(plant.model.site_bodyid[self._sid])
+        law = self.native_law if self.native_law is not None else self.law
+        return law, self.origin, self._sid, int(plant.model.site_bodyid[self._sid])
 
     def apply(self, plant: MujocoPlant, qfrc: np.ndarray) -> None:
         """Adds the force's generalised force to ``qfrc`` (MujocoPlant environment hook).
@@ -603,6 +609,8 @@ class ArmCore:
         options: the station's :class:`ArmOptions`.
         force_law: the external force on the robot at the TCP, ``(t, x, v) -> F``.
         wall: (axis, x_e) of the slab, for the view only.
+        native_law: ``force_law`` as numbers, for ``plant_kernel = "native"`` (see
+            :attr:`ForceAtTcp.native_law`); None: the compiled period calls ``force_law``.
 
     Raises:
         ConfigError: a physics step that does not divide the period.
@@ -610,7 +618,8 @@ class ArmCore:
 
     def __init__(self, role: str, scenario: Scenario, impedance: tuple[float, float, float],
                  options: ArmOptions, force_law: Callable[[float, np.ndarray, np.ndarray], np.ndarray],
-                 wall: tuple[int, float] | None = None) -> None:
+                 wall: tuple[int, float] | None = None,
+                 native_law: tuple[int, int, float, float, float] | None = None) -> None:
         st = check_arm_scenario(scenario, role)
         self.role = role
         self.options = o = options
@@ -629,7 +638,7 @@ class ArmCore:
         R0, p0 = kin0.pose(TCP)
         self.p0 = np.array(p0)
         self.R0 = np.array(R0)
-        self.law = ForceAtTcp(force_law, self.p0)
+        self.law = ForceAtTcp(force_law, self.p0, native_law)
         xml = mjcf_from_pinocchio(true.pin_model, {SITE: TCP}, timestep=st.substep)
         visual = o.viewer or bool(o.render_dir)
         mjmodel = _visual_model(xml, wall, self.p0) if visual else mujoco.MjModel.from_xml_string(xml)

@@ -8,8 +8,9 @@
  *   tau_f = b q' + (tau_c + (tau_s - tau_c) e^{-alpha|q'|}) sgn(q')          (3.78)
  *           with sgn(q') = tanh(q'/eps) (eps > 0) or the sign
  *   qfrc  = tau - tau_f
- *   F     = law(t, p - p_0, v)                 the station's force at one site (a Python
- *                                              callable: the operator's grip, the slab)
+ *   F     = law(t, p - p_0, v)                 the station's force at one site: a Python
+ *                                              callable (the operator's grip), or the slab
+ *                                              (3.81) given as numbers, evaluated here
  *   qfrc += J(p)^T F                           mj_applyFT at the site's body
  *   qfrc_applied = qfrc; mj_step2              integration (time += timestep)
  *
@@ -45,6 +46,43 @@ static int vec(PyObject *o, npy_intp n, double **out, const char *name) {
     return 0;
 }
 
+/* The slab of (3.81) as the slave's force law: law = (1, axis, x_e, K_e, D_e). With
+ * delta = x[axis] - x_e, the force on the wall is F_e = K_e delta + D_e delta v[axis]
+ * (delta > 0, v[axis] > 0), K_e delta (delta > 0, v[axis] <= 0), else 0; the law returns
+ * its reaction on the robot, -F_e on the axis and -0.0 on the others: the operations and
+ * order of ArmSlave.force_on_robot and Wall.force (-ffp-contract=off: the same bits). */
+typedef struct {
+    int on, axis;
+    double x_e, ke, de;
+} Slab;
+
+static int parse_slab(PyObject *law, Slab *w) {
+    w->on = 0;
+    if (!PyTuple_Check(law))
+        return 0;
+    int kind;
+    if (!PyArg_ParseTuple(law, "iiddd", &kind, &w->axis, &w->x_e, &w->ke, &w->de))
+        return -1;
+    if (kind != 1 || w->axis < 0 || w->axis > 2) {
+        PyErr_SetString(PyExc_ValueError, "a force law given as numbers must be the slab (1, axis in 0..2, x_e, K_e, D_e)");
+        return -1;
+    }
+    w->on = 1;
+    return 0;
+}
+
+static void slab_force(const Slab *w, const double *x, const double *v, double *f) {
+    double delta = x[w->axis] - w->x_e, fe;
+    if (delta <= 0.0)
+        fe = 0.0;
+    else if (v[w->axis] > 0.0)
+        fe = w->ke * delta + w->de * delta * v[w->axis];
+    else
+        fe = w->ke * delta;
+    f[0] = f[1] = f[2] = -0.0;
+    f[w->axis] = -fe;
+}
+
 /* step(fns, m, d, nv, substeps, t0, ts, tau, qvel, qfrc_applied, site_xpos, friction, law, site) */
 static PyObject *plant_step(PyObject *self, PyObject *args) {
     unsigned long long f1, f2, fov, fft, fkin, fcompos, fcomvel, maddr, daddr;
@@ -67,6 +105,9 @@ static PyObject *plant_step(PyObject *self, PyObject *args) {
     if (has_friction && (vec(b_o, nv, &b, "viscous") || vec(c_o, nv, &c, "coulomb") || vec(drop_o, nv, &drop, "drop") ||
                          vec(na_o, nv, &na, "neg_alpha")))
         return NULL;
+    Slab slab;
+    if (law != Py_None && parse_slab(law, &slab))
+        return NULL;
     step_t step1 = (step_t)(uintptr_t)f1, step2 = (step_t)(uintptr_t)f2;
     step_t kin = (step_t)(uintptr_t)fkin, compos = (step_t)(uintptr_t)fcompos, comvel = (step_t)(uintptr_t)fcomvel;
     objvel_t objvel = (objvel_t)(uintptr_t)fov;
@@ -79,7 +120,8 @@ static PyObject *plant_step(PyObject *self, PyObject *args) {
     if (tf0 == NULL)
         return NULL;
     PyObject *force = NULL;
-    double qfrc[64], v6[6], zero[3] = {0.0, 0.0, 0.0};
+    double qfrc[64], v6[6], zero[3] = {0.0, 0.0, 0.0}, fslab[3];
+    int have_slab = 0;
     for (int i = 0; i < substeps; i++) {
         step1(m, d);
         for (int j = 0; j < nv; j++) {
@@ -95,7 +137,19 @@ static PyObject *plant_step(PyObject *self, PyObject *args) {
                 qfrc[j] = tau[j];
             }
         }
-        if (law != Py_None) {
+        if (law != Py_None && slab.on) {
+            objvel(m, d, objtype, sid, v6, 0);
+            const double *p = xpos + 3 * sid;
+            double xs[3], vs[3];
+            for (int k = 0; k < 3; k++) {
+                xs[k] = p[k] - origin[k];
+                vs[k] = v6[3 + k];
+            }
+            slab_force(&slab, xs, vs, fslab);
+            have_slab = 1;
+            if (fslab[0] != 0.0 || fslab[1] != 0.0 || fslab[2] != 0.0)
+                applyft(m, d, fslab, zero, p, body, qfrc);
+        } else if (law != Py_None) {
             objvel(m, d, objtype, sid, v6, 0);
             const double *p = xpos + 3 * sid;
             PyObject *x = PyArray_SimpleNew(1, three, NPY_DOUBLE), *v = PyArray_SimpleNew(1, three, NPY_DOUBLE);
@@ -134,6 +188,12 @@ static PyObject *plant_step(PyObject *self, PyObject *args) {
         memcpy(qfrc_applied, qfrc, sizeof(double) * (size_t)nv);
         step2(m, d);
         t += ts; /* mj_step2's Euler advance: d->time += m->opt.timestep */
+    }
+    if (have_slab) { /* the slab's force at the last physics step, as the callable's would be */
+        force = PyArray_SimpleNew(1, three, NPY_DOUBLE);
+        if (force == NULL)
+            goto fail;
+        memcpy(PyArray_DATA((PyArrayObject *)force), fslab, sizeof fslab);
     }
     if (force == NULL) {
         force = Py_None;
