@@ -119,6 +119,8 @@ class MujocoPlant:
         self.fresh_site_state: tuple[np.ndarray, np.ndarray] | None = None
         self._native: _NativePeriod | None = _NativePeriod(self) if kernel == "native" else None
         self._wnum = self.data.warning.number  # a live (strided) view of the warning counters
+        # live views of the state, for _check (the data's buffers live as long as it does)
+        self._qpos_live, self._qvel_live = self.data.qpos, self.data.qvel
         self._warn0_bytes = b""
         self._warn0 = self._warning_counts()
         self._t_start = 0.0
@@ -230,7 +232,6 @@ class MujocoPlant:
         return counts
 
     def _check(self) -> None:
-        d = self.data
         counts = self._wnum  # a live view of the data's counters
         # unchanged bytes: no counter rose (the common case, without two numpy calls)
         if counts.tobytes() != self._warn0_bytes and (counts > self._warn0).any():
@@ -239,8 +240,9 @@ class MujocoPlant:
             self._warn0 = counts
             # MuJoCo resets the data on a bad qacc: report the time the tick started
             raise PlantError("MuJoCo warning(s) " + ", ".join(fired), float(self._t_start), fired)
-        if not (math.isfinite(_add_reduce(d.qpos) + _add_reduce(d.qvel))
-                or (np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all())):
+        qpos, qvel = self._qpos_live, self._qvel_live
+        if not (math.isfinite(_add_reduce(qpos) + _add_reduce(qvel))
+                or (np.isfinite(qpos).all() and np.isfinite(qvel).all())):
             raise PlantError("non-finite state", self.time)
 
     def __repr__(self) -> str:
