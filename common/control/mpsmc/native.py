@@ -14,11 +14,13 @@ kernel fuses, for the joint manifold (the stations' controller):
 * the torque (3.65b)/(3.68) and joint-range (3.65c) rows checked on that v_0;
 * τ = B̂ (v_0 + v_smc) + bias (3.2), clipped, and the state updates.
 
-What stays in Python: the pinocchio snapshot (:meth:`RobotModel.compute`, pinocchio's
-algorithms), the task references, ``log3`` of the orientation error (pinocchio), the
+What stays in Python: pinocchio's algorithms (:meth:`RobotModel.compute_views`: the same
+``computeAllTerms`` as :meth:`RobotModel.compute`, with B(q), n(q, q̇) and the tasks' frame
+terms handed to the kernel as views into pinocchio's data, no snapshot copied; the kernel
+makes B(q) symmetric from its upper triangle as ``compute()`` does), the task references, ``log3`` of the orientation error (pinocchio), the
 delay prediction (3.72)-(3.77), and every tick whose closed form fails a limit row: the
-kernel then changes nothing and the numpy tick runs the QP cascade (3.65)-(3.67) from the
-same snapshot. With ``hierarchy = "daqp"`` such a tick stays here instead: the kernel
+kernel then changes nothing and the numpy tick runs the QP cascade (3.65)-(3.67) from
+:meth:`RobotModel.snapshot` of the same terms. With ``hierarchy = "daqp"`` such a tick stays here instead: the kernel
 writes the lifted hierarchy of :mod:`~teleop.common.control.lexqp` (the limit rows of
 ``inequality()``, each level's objective rows and lower-task damping) into the arrays
 bound with ``bind_qp``, one DAQP call solves it, and ``finish(v_0)`` completes the tick
