@@ -83,7 +83,8 @@ class ArmMaster(MasterStation):
         self._ref_cache: tuple[float, list[tuple[float, float]]] | None = None
         options = ArmOptions.from_table(scenario.master.options, "master.options")
         self.extra_topics: Mapping[str, Mapping[str, str]] = {"/arm": ARM_FIELDS, "/loop/arm": ARM_TIMING_FIELDS}
-        self.core = ArmCore("master", scenario, (imp.Mm, imp.Dm, imp.Km), options, self.grip)
+        self.core = ArmCore("master", scenario, (imp.Mm, imp.Dm, imp.Km), options, self.grip,
+                            native_law=self._grip_of_period)
         self.t = 0.0
         self.x, self.v = self.core.tcp()
         self.F_h = self.core.measure(self.grip(0.0, self.x, self.v))
@@ -121,6 +122,20 @@ class ArmMaster(MasterStation):
         # Python floats: the same IEEE operations as on the array's float64 entries
         xs, vs = np.asarray(x, dtype=float).tolist(), np.asarray(v, dtype=float).tolist()
         return np.array([Kh * (xr - xs[k]) + Dh * (vr - vs[k]) for k, (xr, vr) in enumerate(self._reference_at(t))])
+
+    def _grip_of_period(self, t0: float, ts: float, n: int) -> tuple[int, float, float, np.ndarray]:
+        """:meth:`grip` for the compiled plant period (``ForceAtTcp.native_law``): the
+        references (x_r, x_r') at the n physics-step times t0, t0 + ts, ... (summed as the
+        period sums them), for ``F = K_h (x_r - x) + D_h (x_r' - v)`` (grip's bits)."""
+        at = self.reference.at
+        rows = []
+        t = t0
+        for _ in range(n):
+            axes = at(t)
+            rows += [a[0] for a in axes]
+            rows += [a[1] for a in axes]
+            t += ts
+        return 2, self.Kh, self.Dh, np.array(rows)
 
     def view(self) -> MasterView:
         return MasterView(self.x.copy(), self.v.copy(), self.F_h.copy(), self.F_ed.copy())

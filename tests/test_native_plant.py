@@ -70,9 +70,32 @@ def test_slab_evaluated_in_c_gives_the_python_laws_bits():
     np.testing.assert_array_equal(b, a)
 
 
+def test_grip_evaluated_in_c_gives_the_python_laws_bits():
+    """The operator's grip as numbers per period (references at the physics-step times):
+    the same bits as the compiled period calling ArmMaster.grip at every physics step."""
+    from teleop.common.sim.plants.mujoco_plant import _NativePeriod
+    from teleop.master.arm import ArmMaster
+
+    rows = {}
+    for grip_in_c in (False, True):
+        m = ArmMaster(_scenario("native", ["master.operator.start_delay=0.0"]))
+        assert m.core.law.period_law is not None
+        if not grip_in_c:
+            m.core.law.native_law = None
+            m.core.plant._native = _NativePeriod(m.core.plant)
+        out = []
+        for k in range(300):
+            m.step(k * 1e-3, 1e-3, np.zeros(3))
+            d = m.core.plant.data
+            out.append(np.concatenate([d.qpos, d.qvel, m.F_h, m.core.law.force, m.core.record["tau_friction"]]))
+        rows[grip_in_c] = np.array(out)
+    assert np.abs(rows[False][:, 17:20]).max() > 0.02  # the grip pulled
+    np.testing.assert_array_equal(rows[True], rows[False])
+
+
 def test_a_bad_slab_spec_is_refused():
     true = RobotModel.panda()
-    for spec in ((2, 0, 0.0, 1e3, 1.0), (1, 3, 0.0, 1e3, 1.0), (1, 0, 0.0)):
+    for spec in ((2, 0, 0.0, 1e3, 1.0), (1, 3, 0.0, 1e3, 1.0), (1, 0, 0.0), (2, 1.0, 1.0, np.zeros(5)), ("x",)):
         tcp = ForceAtTcp(lambda t, x, v: np.zeros(3), np.zeros(3), native_law=spec)
         p = arm_plant(true.pin_model, 0.002, sites={"ee": "panda_hand_tcp"}, environments=[tcp], kernel="native")
         with pytest.raises((ValueError, TypeError)):

@@ -398,10 +398,12 @@ class ForceAtTcp:
     """
 
     def __init__(self, law: Callable[[float, np.ndarray, np.ndarray], np.ndarray], origin: np.ndarray,
-                 native_law: tuple[int, int, float, float, float] | None = None) -> None:
+                 native_law: tuple | Callable[[float, float, int], tuple] | None = None) -> None:
         self.law = law
         #: the same law as numbers the compiled plant period evaluates itself (no Python
-        #: call per physics step): ``(1, axis, x_e, K_e, D_e)``, the slab (3.81); or None
+        #: call per physics step), or None: ``(1, axis, x_e, K_e, D_e)``, the slab (3.81);
+        #: or a callable ``(t0, ts, n) -> (2, K_h, D_h, refs)`` giving a period's grip, refs
+        #: the (n, 6) references (x_r, x_r') at the physics-step times t0, t0 + ts, ...
         self.native_law = native_law
         self.origin = np.asarray(origin, dtype=float).copy()
         self.force = np.zeros(3)
@@ -443,8 +445,14 @@ class ForceAtTcp:
         the callable); it sets :attr:`force` after the period."""
         if self._sid is None:
             self._sid = plant.site_id(SITE)
-        law = self.native_law if self.native_law is not None else self.law
+        law = self.native_law if isinstance(self.native_law, tuple) else self.law
         return law, self.origin, self._sid, int(plant.model.site_bodyid[self._sid])
+
+    @property
+    def period_law(self) -> Callable[[float, float, int], tuple] | None:
+        """:attr:`native_law` where it is given per period (the grip), else None."""
+        nl = self.native_law
+        return None if nl is None or isinstance(nl, tuple) else nl
 
     def apply(self, plant: MujocoPlant, qfrc: np.ndarray) -> None:
         """Adds the force's generalised force to ``qfrc`` (MujocoPlant environment hook).
@@ -619,7 +627,7 @@ class ArmCore:
     def __init__(self, role: str, scenario: Scenario, impedance: tuple[float, float, float],
                  options: ArmOptions, force_law: Callable[[float, np.ndarray, np.ndarray], np.ndarray],
                  wall: tuple[int, float] | None = None,
-                 native_law: tuple[int, int, float, float, float] | None = None) -> None:
+                 native_law: tuple | Callable[[float, float, int], tuple] | None = None) -> None:
         st = check_arm_scenario(scenario, role)
         self.role = role
         self.options = o = options

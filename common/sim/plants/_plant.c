@@ -9,8 +9,9 @@
  *           with sgn(q') = tanh(q'/eps) (eps > 0) or the sign
  *   qfrc  = tau - tau_f
  *   F     = law(t, p - p_0, v)                 the station's force at one site: a Python
- *                                              callable (the operator's grip), or the slab
- *                                              (3.81) given as numbers, evaluated here
+ *                                              callable, or given as numbers and evaluated
+ *                                              here: the slab (3.81), the operator's grip
+ *                                              (a spring-damper to references per step)
  *   qfrc += J(p)^T F                           mj_applyFT at the site's body
  *   qfrc_applied = qfrc; mj_step2              integration (time += timestep)
  *
@@ -51,27 +52,49 @@ static int vec(PyObject *o, npy_intp n, double **out, const char *name) {
  * (delta > 0, v[axis] > 0), K_e delta (delta > 0, v[axis] <= 0), else 0; the law returns
  * its reaction on the robot, -F_e on the axis and -0.0 on the others: the operations and
  * order of ArmSlave.force_on_robot and Wall.force (-ffp-contract=off: the same bits). */
+/* The operator's grip on the master as its force law: law = (2, K_h, D_h, refs), refs a
+ * C-contiguous (substeps, 6) float64 array of (x_r, x_r') at each physics step's start
+ * time: F = K_h (x_r - x) + D_h (x_r' - v) per axis, the operations and order of
+ * ArmMaster.grip (the caller evaluates the references at the times this loop passes a
+ * callable law: t0, then t += ts). */
 typedef struct {
-    int on, axis;
+    int on, axis; /* on: 0 a callable (or none), 1 the slab, 2 the grip */
     double x_e, ke, de;
+    const double *refs;
 } Slab;
 
-static int parse_slab(PyObject *law, Slab *w) {
+static int parse_slab(PyObject *law, Slab *w, int substeps) {
     w->on = 0;
     if (!PyTuple_Check(law))
         return 0;
-    int kind;
-    if (!PyArg_ParseTuple(law, "iiddd", &kind, &w->axis, &w->x_e, &w->ke, &w->de))
-        return -1;
-    if (kind != 1 || w->axis < 0 || w->axis > 2) {
-        PyErr_SetString(PyExc_ValueError, "a force law given as numbers must be the slab (1, axis in 0..2, x_e, K_e, D_e)");
-        return -1;
+    int kind = PyTuple_Size(law) > 0 ? (int)PyLong_AsLong(PyTuple_GetItem(law, 0)) : -1;
+    if (kind == 1 && PyArg_ParseTuple(law, "iiddd", &kind, &w->axis, &w->x_e, &w->ke, &w->de) && w->axis >= 0 &&
+        w->axis <= 2) {
+        w->on = 1;
+        return 0;
     }
-    w->on = 1;
-    return 0;
+    PyObject *refs = NULL;
+    double *r;
+    if (kind == 2 && PyArg_ParseTuple(law, "iddO", &kind, &w->ke, &w->de, &refs) &&
+        vec(refs, 6 * (npy_intp)substeps, &r, "grip references") == 0) {
+        w->refs = r;
+        w->on = 2;
+        return 0;
+    }
+    PyErr_Clear();
+    PyErr_SetString(PyExc_ValueError, "a force law given as numbers must be the slab (1, axis in 0..2, x_e, K_e, D_e) "
+                                      "or the grip (2, K_h, D_h, references of shape (substeps, 6))");
+    return -1;
 }
 
-static void slab_force(const Slab *w, const double *x, const double *v, double *f) {
+/* the law's force at physics step i for the site's x, v (task frame) */
+static void slab_force(const Slab *w, int i, const double *x, const double *v, double *f) {
+    if (w->on == 2) {
+        const double *r = w->refs + 6 * i;
+        for (int k = 0; k < 3; k++)
+            f[k] = w->ke * (r[k] - x[k]) + w->de * (r[3 + k] - v[k]);
+        return;
+    }
     double delta = x[w->axis] - w->x_e, fe;
     if (delta <= 0.0)
         fe = 0.0;
@@ -105,8 +128,8 @@ static PyObject *plant_step(PyObject *self, PyObject *args) {
     if (has_friction && (vec(b_o, nv, &b, "viscous") || vec(c_o, nv, &c, "coulomb") || vec(drop_o, nv, &drop, "drop") ||
                          vec(na_o, nv, &na, "neg_alpha")))
         return NULL;
-    Slab slab;
-    if (law != Py_None && parse_slab(law, &slab))
+    Slab slab = {0};
+    if (law != Py_None && parse_slab(law, &slab, substeps))
         return NULL;
     step_t step1 = (step_t)(uintptr_t)f1, step2 = (step_t)(uintptr_t)f2;
     step_t kin = (step_t)(uintptr_t)fkin, compos = (step_t)(uintptr_t)fcompos, comvel = (step_t)(uintptr_t)fcomvel;
@@ -145,7 +168,7 @@ static PyObject *plant_step(PyObject *self, PyObject *args) {
                 xs[k] = p[k] - origin[k];
                 vs[k] = v6[3 + k];
             }
-            slab_force(&slab, xs, vs, fslab);
+            slab_force(&slab, i, xs, vs, fslab);
             have_slab = 1;
             if (fslab[0] != 0.0 || fslab[1] != 0.0 || fslab[2] != 0.0)
                 applyft(m, d, fslab, zero, p, body, qfrc);

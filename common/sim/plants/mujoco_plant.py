@@ -285,9 +285,12 @@ class _NativePeriod:
         # views of the data's own buffers: they stay valid for the data's lifetime
         self._head = (fns, m._address, d._address, plant.nv, plant.substeps)
         self._qvel, self._qfrc, self._xpos = d.qvel, d.qfrc_applied, d.site_xpos
+        #: a force law given per period (``period_law(t0, ts, n)``, ForceAtTcp's grip), or None
+        self._period_law = None
         if self.env is not None:
             law, origin, sid, body = self.env.native_spec(plant)
             self._site = (law, np.ascontiguousarray(origin, dtype=float), int(mujoco.mjtObj.mjOBJ_SITE), sid, body)
+            self._period_law = getattr(self.env, "period_law", None)
         else:
             self._site = (None, np.zeros(3), 0, 0, 0)
         self._ts = float(m.opt.timestep)
@@ -296,8 +299,12 @@ class _NativePeriod:
         d = self.plant.data
         fns, maddr, daddr, nv, n = self._head
         xpos = self._xpos if self._xpos.size else np.zeros(3)
-        tau_f0, force, site = self._step(fns, maddr, daddr, nv, n, d.time, self._ts, np.ascontiguousarray(tau),
-                                         self._qvel, self._qfrc, xpos, self._friction, self._site)
+        t0 = d.time
+        site = self._site
+        if self._period_law is not None:
+            site = (self._period_law(t0, self._ts, n), *site[1:])
+        tau_f0, force, site = self._step(fns, maddr, daddr, nv, n, t0, self._ts, np.ascontiguousarray(tau),
+                                         self._qvel, self._qfrc, xpos, self._friction, site)
         if self.plant.friction is not None:
             self.plant.friction_torque_start = tau_f0
         if self.env is not None and force is not None:
