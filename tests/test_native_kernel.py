@@ -198,15 +198,6 @@ def test_bad_kernel_name_is_a_config_error() -> None:
     assert ei.value.key == "kernel"
 
 
-def test_task_manifold_is_refused_by_native() -> None:
-    est = RobotModel.panda()
-    imp = PositionTask("panda_hand_tcp", Impedance(2.0, 40.0, 200.0, dim=3))
-    cfg = MPSMCConfig(kernel="native").with_variant("mpsmc")
-    with pytest.raises(ConfigError, match="manifold 'task'") as ei:
-        MPSMC(est, cfg, [imp], [TorqueLimit(-est.effort, est.effort, 7)])
-    assert ei.value.key == "kernel"
-
-
 def test_unbuilt_kernel_fails_clearly(monkeypatch) -> None:
     import teleop.common.control.mpsmc as pkg
 
@@ -229,13 +220,17 @@ def test_arm_option_kernel_is_validated() -> None:
         ArmOptions.from_table({"kernel": "cuda"}, "master.options")
     assert ei.value.key == "master.options.kernel"
     assert ArmOptions.from_table({"kernel": "native"}, "master.options").kernel == "native"
+    # the task manifold (controller "mpsmc-task") runs in the kernel too
     sc = load_scenario(ARM, ['master.options.kernel="native"', 'master.options.controller="mpsmc-task"'])
     from teleop.common.stations.arm import ArmCore
 
-    with pytest.raises(ConfigError) as ei:
-        ArmCore("master", sc, (2.0, 40.0, 200.0), ArmOptions.from_table(dict(sc.master.options), "master.options"),
-                lambda t, x, v: np.zeros(3))
-    assert ei.value.key == "master.options.kernel"
+    core = ArmCore("master", sc, (2.0, 40.0, 200.0), ArmOptions.from_table(dict(sc.master.options), "master.options"),
+                   lambda t, x, v: np.zeros(3))
+    assert core.ctrl.config.manifold == "task"
+    for k in range(20):
+        out = core.step(k * core.dt, np.zeros(3), np.zeros(3))
+        assert out.status == "ok" and len(out.task_sigma) == len(core.ctrl.tasks)
+    assert core.ctrl._native.ticks == 20
 
 
 def test_replaced_config_repacks_the_kernel() -> None:

@@ -46,6 +46,8 @@ static dgesdd_t dgesdd_ = NULL;
 #define MAXL 4
 #define MAXLIM 4
 #define MAXR (MAXT * MAXM + MAXNV)
+/* a step's fresh output arrays: 5 of nv, 3 per task, and each task's Sigma_i (task manifold) */
+#define NOUT_MAX (5 + 4 * MAXT)
 
 enum { K_POSITION = 0, K_ORIENTATION = 1, K_JOINT = 2 };
 enum { L_TORQUE = 0, L_JOINT = 1 };
@@ -55,6 +57,7 @@ typedef struct {
     int idx[MAXM];
     double weight, sqrtw;
     double Mi[MAXM * MAXM], Di[MAXM * MAXM], Ki[MAXM * MAXM];
+    double Minv[MAXM * MAXM]; /* M_i^-1, for the task manifold */
 } Task;
 
 typedef struct {
@@ -87,6 +90,11 @@ typedef struct {
     double sv_M[MAXNV * MAXNV], sv_bias[MAXNV], sv_vsmc[MAXNV], sv_u[MAXNV], sv_s[MAXNV];
     /* B(q) made symmetric from pinocchio's column-major upper triangle (step's M) */
     double Msym[MAXNV * MAXNV];
+    /* the task manifold (3.61)-(3.62) (manifold = "task"): its switch, null-space sliding,
+     * the pseudo-inverses' rcond; this tick's J_i, Sigma_i and delta, committed by tail() */
+    int tman, nss;
+    double rcond;
+    double Jk[MAXT][MAXM * MAXNV], sig[MAXT][MAXM], dcur[MAXNV];
 } Kernel;
 
 /* ------------------------------------------------------------------ arrays */
@@ -273,7 +281,7 @@ static double qp_bound(double x) { return x > 1e30 ? 1e30 : x < -1e30 ? -1e30 : 
  * state q_dot_0 += T_s v_0, int u += T_s u; returns whether tau was clipped */
 static int tail(Kernel *self, const double *M, const double *v0, const double *vsmc, const double *bias,
                 const double *u, double *tau, double *tau_req, double **res_out, double **res_int, double *q0d,
-                double *iu) {
+                double *iu, double *dprev, double **sigint) {
     const int nv = self->nv;
     int saturated = 0;
     double vout[MAXNV];
@@ -298,28 +306,127 @@ static int tail(Kernel *self, const double *M, const double *v0, const double *v
         if (self->sliding) iu[j] += self->dt * u[j];
         if (tau[j] != tau_req[j]) saturated = 1;
     }
+    if (self->tman && self->sliding) { /* the task manifold's state: delta and each Sigma_i */
+        memcpy(dprev, self->dcur, sizeof(double) * nv);
+        for (int t = 0; t < self->ntask; t++) memcpy(sigint[t], self->sig[t], sizeof(double) * self->task[t].m);
+    }
     return saturated;
+}
+
+/* Sigma_q of the task manifold (3.61)-(3.62), controller.py MPSMC._task_manifold with ism and
+ * adaptation (the only case packed): Sigma_i = Sigma_i + M_i (J_i (delta - delta_prev)), delta =
+ * q_dot_sigma - q_dot_0, into self->sig (committed by tail()); then sliding.py null_space_sum over
+ * the levels (every level with null-space sliding, else the first):
+ *   out = J_0^+ w_0,  out += (J_l P)^+ (w_l - J_l out),  P -= (J_l P)^+ (J_l P),
+ * w_l the stacked M_i^-1 Sigma_i, each pseudo-inverse by SVD with numpy.linalg.pinv's cut-off
+ * (singular values <= rcond * s_max dropped). Returns 0, or 1 when an SVD fails. */
+static int task_manifold(Kernel *self, const double *vs, const double *q0d, const double *dprev,
+                         double *const *sigint, double *out) {
+    const int nv = self->nv;
+    double dd[MAXNV];
+    for (int j = 0; j < nv; j++) {
+        self->dcur[j] = vs[j] - q0d[j];
+        dd[j] = self->dcur[j] - dprev[j];
+    }
+    for (int t = 0; t < self->ntask; t++) {
+        const Task *T = &self->task[t];
+        double Jd[MAXM];
+        matvec(self->Jk[t], dd, Jd, T->m, nv);
+        for (int i = 0; i < T->m; i++) {
+            double mj = 0.0;
+            for (int k = 0; k < T->m; k++) mj += T->Mi[i * T->m + k] * Jd[k];
+            self->sig[t][i] = sigint[t][i] + mj;
+        }
+    }
+    const int nl = self->nss ? self->nlevel : 1;
+    double P[MAXNV * MAXNV];
+    int have_out = 0, have_P = 0;
+    for (int j = 0; j < nv; j++) out[j] = 0.0;
+    for (int l = 0; l < nl; l++) {
+        double w[MAXR];
+        int R = 0;
+        for (int t = self->level_first[l]; t < self->level_first[l + 1]; t++) {
+            const Task *T = &self->task[t];
+            for (int i = 0; i < T->m; i++, R++) {
+                memcpy(self->Ab + R * nv, self->Jk[t] + i * nv, sizeof(double) * nv);
+                double wi = 0.0;
+                for (int k = 0; k < T->m; k++) wi += T->Minv[i * T->m + k] * self->sig[t][k];
+                w[R] = wi;
+            }
+        }
+        const double *JP = self->Ab;
+        if (have_P) {
+            for (int i = 0; i < R; i++)
+                for (int c = 0; c < nv; c++) {
+                    double sum = 0.0;
+                    for (int k = 0; k < nv; k++) sum += self->Ab[i * nv + k] * P[k * nv + c];
+                    self->AP[i * nv + c] = sum;
+                }
+            JP = self->AP;
+        }
+        if (svd(self, JP, R, nv, self->U, self->S, self->VT) != 0) return 1;
+        const int k = R < nv ? R : nv;
+        const double *S = self->S, cut = self->rcond * S[0];
+        double y[MAXR], z[MAXNV];
+        for (int i = 0; i < R; i++) {
+            double jo = 0.0;
+            if (have_out)
+                for (int c = 0; c < nv; c++) jo += self->Ab[i * nv + c] * out[c];
+            y[i] = have_out ? w[i] - jo : w[i];
+        }
+        for (int i = 0; i < k; i++) {
+            z[i] = 0.0;
+            if (S[i] > cut) {
+                double ut = 0.0;
+                for (int q = 0; q < R; q++) ut += self->U[q * k + i] * y[q];
+                z[i] = ut / S[i];
+            }
+        }
+        for (int c = 0; c < nv; c++) {
+            double dv = 0.0;
+            for (int i = 0; i < k; i++) dv += self->VT[i * nv + c] * z[i];
+            out[c] = have_out ? out[c] + dv : dv;
+        }
+        have_out = 1;
+        if (l < nl - 1) {
+            for (int i = 0; i < nv; i++)
+                for (int c = 0; c < nv; c++) {
+                    double vv = 0.0;
+                    for (int q = 0; q < k; q++)
+                        if (S[q] > cut) vv += self->VT[q * nv + i] * self->VT[q * nv + c];
+                    P[i * nv + c] = (have_P ? P[i * nv + c] : (i == c ? 1.0 : 0.0)) - vv;
+                }
+            have_P = 1;
+        }
+    }
+    return 0;
 }
 
 /* the step's result tuple from its output arrays (takes the references of outs[]) */
 static PyObject *result(Kernel *self, PyObject **outs, int saturated) {
     const int nt = self->ntask;
-    PyObject *res = PyTuple_New(nt), *err = PyTuple_New(nt), *s0 = PyTuple_New(nt), *ret = NULL;
-    if (res && err && s0) {
+    const int ns = self->tman ? nt : 0;
+    PyObject *res = PyTuple_New(nt), *err = PyTuple_New(nt), *s0 = PyTuple_New(nt), *sg = PyTuple_New(ns), *ret = NULL;
+    if (res && err && s0 && sg) {
         for (int t = 0; t < nt; t++) { /* the tuples take the references */
             PyTuple_SET_ITEM(res, t, outs[5 + 3 * t]);
             PyTuple_SET_ITEM(err, t, outs[6 + 3 * t]);
             PyTuple_SET_ITEM(s0, t, outs[7 + 3 * t]);
             outs[5 + 3 * t] = outs[6 + 3 * t] = outs[7 + 3 * t] = NULL;
         }
-        ret = Py_BuildValue("(OOOOOONNN)", saturated ? Py_True : Py_False, outs[0], outs[1], outs[2], outs[3],
-                            outs[4], res, err, s0);
-        res = err = s0 = NULL;
+        for (int t = 0; t < ns; t++) {
+            PyTuple_SET_ITEM(sg, t, outs[5 + 3 * nt + t]);
+            outs[5 + 3 * nt + t] = NULL;
+        }
+        ret = Py_BuildValue("(OOOOOONNNN)", saturated ? Py_True : Py_False, outs[0], outs[1], outs[2], outs[3],
+                            outs[4], res, err, s0, sg);
+        res = err = s0 = sg = NULL;
     }
     Py_XDECREF(res);
     Py_XDECREF(err);
     Py_XDECREF(s0);
-    for (int k = 0; k < 5 + 3 * MAXT; k++) Py_XDECREF(outs[k]);
+    Py_XDECREF(sg);
+    for (int k = 0; k < NOUT_MAX; k++) Py_XDECREF(outs[k]);
     return ret;
 }
 
@@ -416,6 +523,17 @@ static int Kernel_init(Kernel *self, PyObject *args, PyObject *kw) {
         for (int j = 0; j < nv; j++) L->lo[j] = PD_();
         for (int j = 0; j < nv; j++) L->hi[j] = PD_();
     }
+    self->tman = PI_();
+    self->nss = PI_();
+    self->rcond = PD_();
+    if (self->tman) {
+        for (int t = 0; t < self->ntask; t++) {
+            Task *T = &self->task[t];
+            for (int i = 0; i < T->m * T->m; i++) T->Minv[i] = PD_();
+            out_len += T->m;
+        }
+        nargs += 1 + self->ntask; /* delta_prev, then each task's Sigma_i integral */
+    }
     NEED(!short_ && ii == ni && di == nd, "parameters do not match their layout");
     self->nargs = nargs;
     self->out_len = out_len;
@@ -438,9 +556,12 @@ fail:
  * inputs of an orientation task: log3(R R_r^T) (3), J, Jdot_qdot, J v, omega_r (3), omega_dot_r (3), F (m)
  * inputs of a joint task:        q_r, qd_r, qdd_r, F (m each)
  *
+ * then, with the task manifold: delta_prev (nv), each task's Sigma_i integral (m), both written.
+ *
  * Returns, with the state committed, (saturated, tau, tau_requested, v_0, v_smc, Sigma_q,
- * (I_i(v_0), ...), (e_i, ...), (sigma0_i, ...)), fresh arrays; or the int 1 (closed form
- * not finite) or 2 (a limit row fails), with no state changed.
+ * (I_i(v_0), ...), (e_i, ...), (sigma0_i, ...), (Sigma_i, ...) (task manifold, else ())),
+ * fresh arrays; or the int 1 (closed form not finite) or 2 (a limit row fails), with no
+ * state changed.
  */
 static PyObject *Kernel_step(Kernel *self, PyObject *const *args, Py_ssize_t nargs) {
     const int nv = self->nv;
@@ -454,7 +575,7 @@ static PyObject *Kernel_step(Kernel *self, PyObject *const *args, Py_ssize_t nar
     int code = 0, a = 0;
     self->sv_valid = 0;
     const Task *T0 = &self->task[0];
-    PyObject *outs[5 + 3 * MAXT] = {NULL};
+    PyObject *outs[NOUT_MAX] = {NULL};
     int saturated = 0;
     double *M, *h, *qe, *ve, *vs, *fm, *q0d, *iu;
     if (!(M = get_inertia(self, args[a++]))) goto fail;
@@ -467,9 +588,10 @@ static PyObject *Kernel_step(Kernel *self, PyObject *const *args, Py_ssize_t nar
     if (!(iu = get(&B, args[a++], nv, 1, "integral"))) goto fail;
     /* fresh output arrays (a caller may keep them): tau, tau_req, v0, v_smc, Sigma_q, then
      * per task I_i(v_0), e_i, sigma0_i */
-    const int nout = 5 + 3 * self->ntask;
+    const int nout = 5 + 3 * self->ntask + (self->tman ? self->ntask : 0);
     for (int k = 0; k < nout; k++) {
-        outs[k] = new_vector(k < 5 ? nv : self->task[(k - 5) / 3].m);
+        int len = k < 5 ? nv : k < 5 + 3 * self->ntask ? self->task[(k - 5) / 3].m : self->task[k - 5 - 3 * self->ntask].m;
+        outs[k] = new_vector(len);
         if (!outs[k]) goto fail;
     }
 #define OUT(k) ((double *)PyArray_DATA((PyArrayObject *)outs[k]))
@@ -523,6 +645,7 @@ static PyObject *Kernel_step(Kernel *self, PyObject *const *args, Py_ssize_t nar
             }
         }
         if (t == 0) memcpy(J0, Jt, sizeof(double) * m * nv);
+        if (self->tman) memcpy(self->Jk[t], Jt, sizeof(double) * m * nv);
         double *A = self->A[t], *b = self->b[t];
         for (int i = 0; i < m; i++) {
             for (int c = 0; c < nv; c++) {
@@ -544,26 +667,43 @@ static PyObject *Kernel_step(Kernel *self, PyObject *const *args, Py_ssize_t nar
         }
     }
 
-    /* ---- sliding variable (3.46) and super-twisting (3.55)/(4.4) with (3.80) */
+    /* the task manifold's state (read here, written by tail() on a committed tick) */
+    double *dprev = NULL, *sigint[MAXT] = {NULL};
+    if (self->tman) {
+        if (!(dprev = get(&B, args[a++], nv, 1, "delta_prev"))) goto fail;
+        for (int t = 0; t < self->ntask; t++)
+            if (!(sigint[t] = get(&B, args[a++], self->task[t].m, 1, "task manifold integral"))) goto fail;
+    }
+
+    /* ---- sliding variable (3.46) or (3.61)-(3.62), and super-twisting (3.55)/(4.4) with (3.80) */
     double u[MAXNV];
     if (!self->sliding) {
         for (int j = 0; j < nv; j++) s[j] = vsmc[j] = u[j] = 0.0;
-    } else if (self->law == 0) {
-        double ss = 0.0;
-        for (int j = 0; j < nv; j++) {
-            s[j] = vs[j] - q0d[j];
-            ss += s[j] * s[j];
-        }
-        double nrm = sqrt(ss), sq = sqrt(nrm);
-        for (int j = 0; j < nv; j++) {
-            u[j] = s[j] / (nrm + self->ueps);
-            vsmc[j] = -self->k1[j] * (sq * u[j]) - self->k2[j] * iu[j];
-        }
     } else {
-        for (int j = 0; j < nv; j++) {
-            s[j] = vs[j] - q0d[j];
-            u[j] = s[j] / (fabs(s[j]) + self->ueps);
-            vsmc[j] = -self->k1[j] * (sqrt(fabs(s[j])) * u[j]) - self->k2[j] * iu[j];
+        if (self->tman) {
+            if (task_manifold(self, vs, q0d, dprev, sigint, s) != 0) {
+                code = 1;
+                goto done;
+            }
+            for (int t = 0; t < self->ntask; t++) /* this tick's Sigma_i, as ControlOutput.task_sigma */
+                memcpy(PyArray_DATA((PyArrayObject *)outs[5 + 3 * self->ntask + t]), self->sig[t],
+                       sizeof(double) * self->task[t].m);
+        } else {
+            for (int j = 0; j < nv; j++) s[j] = vs[j] - q0d[j];
+        }
+        if (self->law == 0) {
+            double ss = 0.0;
+            for (int j = 0; j < nv; j++) ss += s[j] * s[j];
+            double nrm = sqrt(ss), sq = sqrt(nrm);
+            for (int j = 0; j < nv; j++) {
+                u[j] = s[j] / (nrm + self->ueps);
+                vsmc[j] = -self->k1[j] * (sq * u[j]) - self->k2[j] * iu[j];
+            }
+        } else {
+            for (int j = 0; j < nv; j++) {
+                u[j] = s[j] / (fabs(s[j]) + self->ueps);
+                vsmc[j] = -self->k1[j] * (sqrt(fabs(s[j])) * u[j]) - self->k2[j] * iu[j];
+            }
         }
     }
 
@@ -743,17 +883,17 @@ static PyObject *Kernel_step(Kernel *self, PyObject *const *args, Py_ssize_t nar
     }
 
     /* ---- inverse dynamics (3.2), residuals, state */
-    saturated = tail(self, M, v0, vsmc, bias, u, tau, tau_req, res_out, res_int, q0d, iu);
+    saturated = tail(self, M, v0, vsmc, bias, u, tau, tau_req, res_out, res_int, q0d, iu, dprev, sigint);
 done:
     release(&B);
     if (code) {
-        for (int k = 0; k < 5 + 3 * MAXT; k++) Py_XDECREF(outs[k]);
+        for (int k = 0; k < NOUT_MAX; k++) Py_XDECREF(outs[k]);
         return PyLong_FromLong(code);
     }
     return result(self, outs, saturated);
 fail:
     release(&B);
-    for (int k = 0; k < 5 + 3 * MAXT; k++) Py_XDECREF(outs[k]);
+    for (int k = 0; k < NOUT_MAX; k++) Py_XDECREF(outs[k]);
     return NULL;
 }
 
@@ -795,8 +935,9 @@ static PyObject *Kernel_bind_qp(Kernel *self, PyObject *args) {
 }
 
 /*
- * finish(v_0, qdot0, int_u, <per task: res_int>): completes the last step, whose limit row
- * failed, with the v_0 of the lifted hierarchy: the same result tuple as step, state committed.
+ * finish(v_0, qdot0, int_u, <per task: res_int>[, delta_prev, <per task: Sigma_i integral>]):
+ * completes the last step, whose limit row failed, with the v_0 of the lifted hierarchy: the
+ * same result tuple as step, state committed (the task manifold's arguments as in step).
  */
 static PyObject *Kernel_finish(Kernel *self, PyObject *const *args, Py_ssize_t nargs) {
     const int nv = self->nv, nt = self->ntask;
@@ -804,22 +945,29 @@ static PyObject *Kernel_finish(Kernel *self, PyObject *const *args, Py_ssize_t n
         PyErr_SetString(PyExc_RuntimeError, "native kernel finish: no step waiting for its v_0");
         return NULL;
     }
-    if (nargs != 3 + nt) {
-        PyErr_Format(PyExc_TypeError, "native kernel finish: expected %d arguments, got %zd", 3 + nt, nargs);
+    const int want = 3 + nt + (self->tman ? 1 + nt : 0);
+    if (nargs != want) {
+        PyErr_Format(PyExc_TypeError, "native kernel finish: expected %d arguments, got %zd", want, nargs);
         return NULL;
     }
     Bufs B;
     B.n = 0;
-    PyObject *outs[5 + 3 * MAXT] = {NULL};
+    PyObject *outs[NOUT_MAX] = {NULL};
     double *vin, *q0d, *iu, *res_int[MAXT], *res_out[MAXT];
     if (!(vin = get(&B, args[0], nv, 0, "v0")) || !(q0d = get(&B, args[1], nv, 1, "qdot_0")) ||
         !(iu = get(&B, args[2], nv, 1, "integral")))
         return NULL;
     for (int t = 0; t < nt; t++)
         if (!(res_int[t] = get(&B, args[3 + t], self->task[t].m, 1, "residual integral"))) return NULL;
-    const int nout = 5 + 3 * nt;
+    double *dprev = NULL, *sigint[MAXT] = {NULL};
+    if (self->tman) {
+        if (!(dprev = get(&B, args[3 + nt], nv, 1, "delta_prev"))) return NULL;
+        for (int t = 0; t < nt; t++)
+            if (!(sigint[t] = get(&B, args[4 + nt + t], self->task[t].m, 1, "task manifold integral"))) return NULL;
+    }
+    const int nout = 5 + 3 * nt + (self->tman ? nt : 0);
     for (int k = 0; k < nout; k++) {
-        outs[k] = new_vector(k < 5 ? nv : self->task[(k - 5) / 3].m);
+        outs[k] = new_vector(k < 5 ? nv : k < 5 + 3 * nt ? self->task[(k - 5) / 3].m : self->task[k - 5 - 3 * nt].m);
         if (!outs[k]) {
             for (int q = 0; q < nout; q++) Py_XDECREF(outs[q]);
             return NULL;
@@ -834,10 +982,11 @@ static PyObject *Kernel_finish(Kernel *self, PyObject *const *args, Py_ssize_t n
         res_out[t] = OUT(5 + 3 * t);
         memcpy(OUT(6 + 3 * t), self->e[t], sizeof(double) * self->task[t].m);
         memcpy(OUT(7 + 3 * t), self->s0[t], sizeof(double) * self->task[t].m);
+        if (self->tman) memcpy(OUT(5 + 3 * nt + t), self->sig[t], sizeof(double) * self->task[t].m);
     }
 #undef OUT
     int saturated = tail(self, self->sv_M, v0, self->sv_vsmc, self->sv_bias, self->sv_u, tau, tau_req, res_out,
-                         res_int, q0d, iu);
+                         res_int, q0d, iu, dprev, sigint);
     self->sv_valid = 0;
     return result(self, outs, saturated);
 }

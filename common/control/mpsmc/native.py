@@ -4,10 +4,13 @@ The numpy path of :meth:`MPSMC.step <teleop.common.control.mpsmc.controller.MPSM
 spends about 150 numpy calls of 1-5 µs per tick after the pinocchio snapshot. This
 module packs the controller once into the C kernel ``_kernel.c`` (built by
 ``pip install -e .``) and calls it once per tick with the snapshot's arrays. The
-kernel fuses, for the joint manifold (the stations' controller):
+kernel fuses:
 
 * the task terms A_i = M_i J_i, b_i = M_i (ẍ_r - J̇_i q̇) - D_i ė_i - K_i e_i + F_i (3.59)/(3.79);
-* Σ_q = q̇ - q̇_0 (3.46)/(4.3) and the super-twisting law (3.55)/(4.4) with (3.80);
+* the sliding variable: Σ_q = q̇ - q̇_0 (3.46)/(4.3) on the joint manifold (the stations'
+  controller), or on the task manifold of Sec. 3.7 each Σ_i += M_i J_i Δδ and Σ_q from the
+  levels' null-space recursion (3.61)-(3.62) (:func:`~.sliding.null_space_sum`, one SVD per
+  level); then the super-twisting law (3.55)/(4.4) with (3.80);
 * the friction estimate (3.78) and the bias n̂ + τ̂_f - J_0ᵀ F̂ of (3.2);
 * the closed-form hierarchy (3.64)/(2.1), one LAPACK ``dgesdd`` per level (the routine
   and workspace of the numpy path's :func:`~teleop.common.control.hqp._svd`);
@@ -31,7 +34,7 @@ not bit for bit: the default stays ``"numpy"``, which the lockstep golden digest
 
 Supported: tasks :class:`PositionTask`, :class:`OrientationTask`, :class:`JointTask`
 (exact types), limits :class:`TorqueLimit` and :class:`JointPositionLimit` (exact types),
-manifold ``"joint"``, either super-twisting law, with or without sliding, friction and
+manifold ``"joint"``, or ``"task"`` with ``ism`` and ``adaptation`` (Sec. 3.7's), either super-twisting law, with or without sliding, friction and
 delay prediction. Anything else raises :class:`ConfigError` on ``kernel``. Tasks,
 impedances, weights and limits are packed when the controller is built (and again when
 ``config`` or ``limits`` is replaced); references and forces are read every tick.
@@ -96,8 +99,10 @@ class NativeKernel:
         cfg = ctrl.config
         nv = ctrl.nv
         why = []
-        if cfg.manifold != "joint":
-            why.append(f"manifold {cfg.manifold!r} (only 'joint')")
+        if cfg.manifold == "task" and not (cfg.ism and cfg.adaptation):
+            why.append("manifold 'task' without ism and adaptation (only with both)")
+        elif cfg.manifold not in ("joint", "task"):
+            why.append(f"manifold {cfg.manifold!r} (only 'joint' and 'task')")
         if not isinstance(ctrl.model, RobotModel):
             why.append(f"model {type(ctrl.model).__name__} (only RobotModel)")
         if ctrl.model.nq != nv:
@@ -150,6 +155,16 @@ class NativeKernel:
                 ip += [1, 0]
                 dp.append(lim.horizon)
             dp += np.asarray(lim.lower, dtype=float).tolist() + np.asarray(lim.upper, dtype=float).tolist()
+        #: the task manifold (3.61)-(3.62): its state (ctrl._delta_prev, ctrl._sigma_int) is
+        #: handed to every step and finish
+        self._tman = cfg.manifold == "task"
+        ip += [int(self._tman), int(cfg.null_space_sliding)]
+        dp.append(cfg.pinv_rcond)
+        if self._tman:
+            for li, group in enumerate(ctrl.levels):
+                for t in group:
+                    dp += np.asarray(t.impedance.M_inv, dtype=float).ravel().tolist()
+                    out_len += t.dim
         self._k = mod.Kernel(np.array(ip, dtype=np.int32), np.array(dp, dtype=np.float64))
         if self._k.out_len != out_len:  # pragma: no cover - layout mismatch between the two sides
             raise ConfigError("kernel", f"native layout mismatch: {self._k.out_len} != {out_len}")
@@ -208,14 +223,15 @@ class NativeKernel:
                 args += (res_int[k], pin.log3(R @ ref[0].T), J, a, w, ref[1], ref[2], task._force)
             else:
                 args += (res_int[k], ref[0], ref[1], ref[2], task._force)
-        r = self._k.step(*args)
+        manifold = (ctrl._delta_prev, *ctrl._sigma_int) if self._tman else ()
+        r = self._k.step(*args, *manifold)
         qp = None
         qp_status = ctrl._closed_form_status
         if r == 2 and self._lay is not None:  # a limit row fails: the lifted hierarchy is filled
             z, flag, iters = self._lex.run(self._lay)
             if flag != 1 and flag != 2:  # infeasible, unsolved or unverified (lexqp.run)
                 return None, model.snapshot(qe, ve)  # the numpy tick (relaxed retry, the cascade, fallback)
-            r = self._k.finish(z[: ctrl.nv], ctrl._nominal.value, ctrl._sta.integral, *res_int)
+            r = self._k.finish(z[: ctrl.nv], ctrl._nominal.value, ctrl._sta.integral, *res_int, *manifold)
             qp = self._lex.result(self._lay, self._names, z, iters, t_k)
             qp_status = ("optimal",) * len(self._names)
             self.qp_ticks += 1
@@ -223,7 +239,7 @@ class NativeKernel:
             return None, model.snapshot(qe, ve)
         t_qp = time.perf_counter()
         cfg = ctrl.config
-        saturated, tau, tau_req, v0, v_smc, s, res, err, s0 = r
+        saturated, tau, tau_req, v0, v_smc, s, res, err, s0, task_sigma = r
         if not ctrl._sigma0:
             ctrl._sigma0 = [x.copy() for x in s0]
         if ctrl._predictor is not None:
@@ -236,7 +252,7 @@ class NativeKernel:
             ctrl._last_status = "ok"
         t_end = time.perf_counter()
         return ControlOutput(
-            tau=tau, tau_requested=tau_req, status="ok", v0=v0, v_smc=v_smc, sigma_q=s, task_sigma=(),
+            tau=tau, tau_requested=tau_req, status="ok", v0=v0, v_smc=v_smc, sigma_q=s, task_sigma=task_sigma,
             task_residual=res, task_error=err, qp_status=qp_status,
             saturated=saturated, qp=qp,
             # the kernel fuses the sliding mode and the closed form: both are under "qp"
