@@ -261,8 +261,6 @@ def main() -> None:
     res = {}
     for name, setup in (("4dof-3.7", _setup_4dof_37), ("4dof-2lvl", _setup_4dof_2lvl), ("7dof-2lvl", _setup_7dof)):
         for kernel in kernels:
-            if kernel != "numpy" and name == "4dof-3.7":
-                continue  # task manifold (3.62): the native kernel implements the joint manifold only
             for hier in hierarchies:
                 res[name, kernel, hier] = bench(name, setup, args.ticks, args.gc, not args.no_fast_path, args.pace,
                                                 kernel, hier)
