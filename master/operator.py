@@ -49,25 +49,11 @@ class Reference:
 
     def axis(self, t: float, k: int) -> tuple[float, float]:
         """Reference position [m] and velocity [m/s] of axis ``k`` at time ``t``."""
-        times = self.times
-        if t <= times[0]:
-            return self.points[0][k], 0.0
-        if t >= times[-1]:
-            return self.points[-1][k], 0.0
-        i = self._i
-        if not (times[i] <= t < times[i + 1]):
-            i = 0
-            while t >= times[i + 1]:
-                i += 1
-            self._i = i
-        t0, t1 = times[i], times[i + 1]
-        a, b = self.points[i][k], self.points[i + 1][k]
-        p, dp = _min_jerk((t - t0) / (t1 - t0))
-        return a + (b - a) * p, (b - a) * dp / (t1 - t0)
+        return self.at(t)[k]
 
     def at(self, t: float) -> list[tuple[float, float]]:
-        """:meth:`axis` of every axis at ``t``: the same numbers, with the segment and the
-        blend found once."""
+        """(position [m], velocity [m/s]) of every axis at ``t``: the minimum-jerk blend
+        of the segment holding ``t`` (found once for all axes)."""
         times = self.times
         if t <= times[0]:
             return [(x, 0.0) for x in self.points[0]]

@@ -63,18 +63,26 @@ def test_master_impedance_against_constant_feedback() -> None:
     assert m.F_h[0] == pytest.approx(3.0, rel=1e-3)  # the operator feels the force
 
 
-def test_operator_reference_at_is_axis_of_every_axis() -> None:
-    """Reference.at / FreeMotion.at (the arm master's grip, once per physics step) give
-    axis(t, k)'s bits for every axis: before, inside every segment, on the knots, after."""
-    from teleop.master.operator import FreeMotion, Reference
+def test_operator_reference_at_gives_each_axis_blend() -> None:
+    """Reference.at (the arm master's grip, once per physics step) gives each axis's
+    minimum-jerk blend of the segment holding t, searched from scratch here: before, inside
+    every segment, on the knots, after, and going back in time (its cached segment);
+    FreeMotion.at is axis() of every axis."""
+    from teleop.master.operator import FreeMotion, Reference, _min_jerk
 
-    ref = Reference([[0.0, 0.0, 0.0, 0.0], [0.3, 0.0, 0.0, 0.0], [1.1, 0.2, -0.1, 0.05], [2.0, 0.2, -0.1, 0.05],
-                     [2.7, 0.0, 0.3, 0.0]])
+    rows = [[0.0, 0.0, 0.0, 0.0], [0.3, 0.0, 0.0, 0.0], [1.1, 0.2, -0.1, 0.05], [2.0, 0.2, -0.1, 0.05],
+            [2.7, 0.0, 0.3, 0.0]]
+    ref = Reference(rows)
     free = FreeMotion(3, 0.25)
-    ts = [-1.0, 0.0, 0.3, 1.1, 2.0, 2.7, 5.0, *np.linspace(0.0, 3.0, 997).tolist(), 0.5, 0.1, 2.2]  # also backwards
+    ts = [-1.0, 0.0, 0.3, 1.1, 2.0, 2.7, 5.0, *np.linspace(0.0, 3.0, 997).tolist(), 0.5, 0.1, 2.2]
     for t in ts:
-        for r in (ref, free):
-            got = r.at(t)
-            want = [r.axis(t, k) for k in range(3)]
-            assert got == want, (t, r, got, want)
-            assert all(type(x) is float and type(v) is float for x, v in got)
+        if t <= rows[0][0] or t >= rows[-1][0]:
+            want = [(x, 0.0) for x in (rows[0] if t <= rows[0][0] else rows[-1])[1:]]
+        else:
+            i = max(j for j in range(len(rows) - 1) if rows[j][0] <= t)
+            (t0, *a), (t1, *b) = rows[i], rows[i + 1]
+            p, dp = _min_jerk((t - t0) / (t1 - t0))
+            want = [(a[k] + (b[k] - a[k]) * p, (b[k] - a[k]) * dp / (t1 - t0)) for k in range(3)]
+        got = ref.at(t)
+        assert got == want and [ref.axis(t, k) for k in range(3)] == want, (t, got, want)
+        assert free.at(t) == [free.axis(t, k) for k in range(3)], t
