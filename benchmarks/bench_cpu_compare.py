@@ -19,7 +19,7 @@ this checkout comes after it on the import path). The benchmark scripts themselv
 this checkout's in both cases.
 
 Run:  ``.venv/bin/python benchmarks/bench_cpu_compare.py [--baseline main] [--rounds 3] [--ticks 1200]
-[--kernels numpy,native] [--components] [--plant-kernel native]`` (``--components``: the per-part CPU table of
+[--kernels numpy,native] [--components] [--plant-kernel native] [--realtime 20]`` (``--components``: the per-part CPU table of
 ``bench_arm.py --components`` for both versions).
 """
 
@@ -129,7 +129,7 @@ def _export(rev: str, dest: Path) -> Path:
 
 
 def _run(label: str, pythonpath: str | None, ticks: int, arm_ticks: int, kernels: str = "numpy,native",
-         components: bool = False, mpsmc: bool = True, plant_kernel: str = "numpy") -> None:
+         components: bool = False, mpsmc: bool = True, plant_kernel: str = "numpy", realtime_s: float = 0.0) -> None:
     env = dict(os.environ)
     env.pop("PYTHONPATH", None)
     if pythonpath:
@@ -151,6 +151,16 @@ def _run(label: str, pythonpath: str | None, ticks: int, arm_ticks: int, kernels
     for line in arm.splitlines():
         if any(k in line for k in keep):
             print("  arm " + line.strip(), flush=True)
+    if realtime_s > 0:  # both arm station processes in real time (they inherit PYTHONPATH)
+        rt = subprocess.run(
+            [sys.executable, str(ROOT / "benchmarks" / "bench_arm.py"), "--rates", "1000", "--ticks", "100",
+             "--duration", str(realtime_s), "--kernels", kernels]
+            + (["--plant-kernel", plant_kernel] if plant_kernel != "numpy" else []),
+            env=env, check=True, capture_output=True, text=True,
+        ).stdout
+        for line in rt.splitlines():
+            if "real time, kernel" in line:
+                print("  rt  " + line.strip(), flush=True)
 
 
 def main() -> None:
@@ -164,15 +174,18 @@ def main() -> None:
     ap.add_argument("--arm-only", action="store_true", help="only bench_arm (not the three bench_mpsmc controllers)")
     ap.add_argument("--plant-kernel", choices=("numpy", "native"), default="numpy",
                     help="bench_arm --plant-kernel: the stations' plant period in Python (default) or compiled")
+    ap.add_argument("--realtime", type=float, default=0.0, metavar="S",
+                    help="also run both arm stations in real time for S seconds per round and version "
+                         "(deadline misses, step p50/p99)")
     args = ap.parse_args()
     head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
     with tempfile.TemporaryDirectory(prefix="bench_cpu_compare_") as tmp:
         base = _export(args.baseline, Path(tmp))
         for r in range(1, args.rounds + 1):
             _run(f"round {r}: baseline {args.baseline}", str(base), args.ticks, args.arm_ticks, args.kernels,
-                 args.components, not args.arm_only, args.plant_kernel)
+                 args.components, not args.arm_only, args.plant_kernel, args.realtime)
             _run(f"round {r}: this checkout ({head} + working tree)", None, args.ticks, args.arm_ticks, args.kernels,
-                 args.components, not args.arm_only, args.plant_kernel)
+                 args.components, not args.arm_only, args.plant_kernel, args.realtime)
 
 
 if __name__ == "__main__":
