@@ -93,7 +93,7 @@ def test_grip_evaluated_in_c_gives_the_python_laws_bits():
     np.testing.assert_array_equal(rows[True], rows[False])
 
 
-def test_a_bad_slab_spec_is_refused():
+def test_a_malformed_numeric_force_law_is_refused():
     true = RobotModel.panda()
     for spec in ((2, 0, 0.0, 1e3, 1.0), (1, 3, 0.0, 1e3, 1.0), (1, 0, 0.0), (2, 1.0, 1.0, np.zeros(5)), ("x",)):
         tcp = ForceAtTcp(lambda t, x, v: np.zeros(3), np.zeros(3), native_law=spec)

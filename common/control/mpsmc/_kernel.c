@@ -681,7 +681,13 @@ static PyObject *Kernel_step(Kernel *self, PyObject *const *args, Py_ssize_t nar
         for (int j = 0; j < nv; j++) s[j] = vsmc[j] = u[j] = 0.0;
     } else {
         if (self->tman) {
+            double ssum = 0.0;
             if (task_manifold(self, vs, q0d, dprev, sigint, s) != 0) {
+                code = 1;
+                goto done;
+            }
+            for (int j = 0; j < nv; j++) ssum += s[j];
+            if (!isfinite(ssum)) { /* the numpy tick decides (nothing committed here) */
                 code = 1;
                 goto done;
             }

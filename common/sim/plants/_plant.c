@@ -47,23 +47,24 @@ static int vec(PyObject *o, npy_intp n, double **out, const char *name) {
     return 0;
 }
 
-/* The slab of (3.81) as the slave's force law: law = (1, axis, x_e, K_e, D_e). With
- * delta = x[axis] - x_e, the force on the wall is F_e = K_e delta + D_e delta v[axis]
- * (delta > 0, v[axis] > 0), K_e delta (delta > 0, v[axis] <= 0), else 0; the law returns
- * its reaction on the robot, -F_e on the axis and -0.0 on the others: the operations and
- * order of ArmSlave.force_on_robot and Wall.force (-ffp-contract=off: the same bits). */
-/* The operator's grip on the master as its force law: law = (2, K_h, D_h, refs), refs a
- * C-contiguous (substeps, 6) float64 array of (x_r, x_r') at each physics step's start
- * time: F = K_h (x_r - x) + D_h (x_r' - v) per axis, the operations and order of
- * ArmMaster.grip (the caller evaluates the references at the times this loop passes a
- * callable law: t0, then t += ts). */
+/* A force law given as numbers, evaluated here without a Python call per physics step
+ * (the operations and order of the Python law: -ffp-contract=off gives the same bits):
+ *
+ * - the slab of (3.81), the slave's law: (1, axis, x_e, K_e, D_e). With delta = x[axis] -
+ *   x_e, the force on the wall is F_e = K_e delta + D_e delta v[axis] (delta > 0, v[axis] >
+ *   0), K_e delta (delta > 0, v[axis] <= 0), else 0; the law returns its reaction on the
+ *   robot, -F_e on the axis and -0.0 on the others (ArmSlave.force_on_robot, Wall.force);
+ * - the operator's grip, the master's law: (2, K_h, D_h, refs), refs a C-contiguous
+ *   (substeps, 6) float64 array of (x_r, x_r') at each physics step's start time: F =
+ *   K_h (x_r - x) + D_h (x_r' - v) per axis (ArmMaster.grip; the caller evaluates the
+ *   references at the times this loop passes a callable law: t0, then t += ts). */
 typedef struct {
     int on, axis; /* on: 0 a callable (or none), 1 the slab, 2 the grip */
     double x_e, ke, de;
     const double *refs;
-} Slab;
+} NumLaw;
 
-static int parse_slab(PyObject *law, Slab *w, int substeps) {
+static int parse_law(PyObject *law, NumLaw *w, int substeps) {
     w->on = 0;
     if (!PyTuple_Check(law))
         return 0;
@@ -88,7 +89,7 @@ static int parse_slab(PyObject *law, Slab *w, int substeps) {
 }
 
 /* the law's force at physics step i for the site's x, v (task frame) */
-static void slab_force(const Slab *w, int i, const double *x, const double *v, double *f) {
+static void law_force(const NumLaw *w, int i, const double *x, const double *v, double *f) {
     if (w->on == 2) {
         const double *r = w->refs + 6 * i;
         for (int k = 0; k < 3; k++)
@@ -128,8 +129,8 @@ static PyObject *plant_step(PyObject *self, PyObject *args) {
     if (has_friction && (vec(b_o, nv, &b, "viscous") || vec(c_o, nv, &c, "coulomb") || vec(drop_o, nv, &drop, "drop") ||
                          vec(na_o, nv, &na, "neg_alpha")))
         return NULL;
-    Slab slab = {0};
-    if (law != Py_None && parse_slab(law, &slab, substeps))
+    NumLaw num = {0};
+    if (law != Py_None && parse_law(law, &num, substeps))
         return NULL;
     step_t step1 = (step_t)(uintptr_t)f1, step2 = (step_t)(uintptr_t)f2;
     step_t kin = (step_t)(uintptr_t)fkin, compos = (step_t)(uintptr_t)fcompos, comvel = (step_t)(uintptr_t)fcomvel;
@@ -143,8 +144,8 @@ static PyObject *plant_step(PyObject *self, PyObject *args) {
     if (tf0 == NULL)
         return NULL;
     PyObject *force = NULL;
-    double qfrc[64], v6[6], zero[3] = {0.0, 0.0, 0.0}, fslab[3];
-    int have_slab = 0;
+    double qfrc[64], v6[6], zero[3] = {0.0, 0.0, 0.0}, fnum[3];
+    int have_num = 0;
     for (int i = 0; i < substeps; i++) {
         step1(m, d);
         for (int j = 0; j < nv; j++) {
@@ -160,7 +161,7 @@ static PyObject *plant_step(PyObject *self, PyObject *args) {
                 qfrc[j] = tau[j];
             }
         }
-        if (law != Py_None && slab.on) {
+        if (law != Py_None && num.on) {
             objvel(m, d, objtype, sid, v6, 0);
             const double *p = xpos + 3 * sid;
             double xs[3], vs[3];
@@ -168,10 +169,10 @@ static PyObject *plant_step(PyObject *self, PyObject *args) {
                 xs[k] = p[k] - origin[k];
                 vs[k] = v6[3 + k];
             }
-            slab_force(&slab, i, xs, vs, fslab);
-            have_slab = 1;
-            if (fslab[0] != 0.0 || fslab[1] != 0.0 || fslab[2] != 0.0)
-                applyft(m, d, fslab, zero, p, body, qfrc);
+            law_force(&num, i, xs, vs, fnum);
+            have_num = 1;
+            if (fnum[0] != 0.0 || fnum[1] != 0.0 || fnum[2] != 0.0)
+                applyft(m, d, fnum, zero, p, body, qfrc);
         } else if (law != Py_None) {
             objvel(m, d, objtype, sid, v6, 0);
             const double *p = xpos + 3 * sid;
@@ -212,11 +213,11 @@ static PyObject *plant_step(PyObject *self, PyObject *args) {
         step2(m, d);
         t += ts; /* mj_step2's Euler advance: d->time += m->opt.timestep */
     }
-    if (have_slab) { /* the slab's force at the last physics step, as the callable's would be */
+    if (have_num) { /* the law's force at the last physics step, as the callable's would be */
         force = PyArray_SimpleNew(1, three, NPY_DOUBLE);
         if (force == NULL)
             goto fail;
-        memcpy(PyArray_DATA((PyArrayObject *)force), fslab, sizeof fslab);
+        memcpy(PyArray_DATA((PyArrayObject *)force), fnum, sizeof fnum);
     }
     if (force == NULL) {
         force = Py_None;
