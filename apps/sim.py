@@ -57,6 +57,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--duration", type=float, default=None, help="simulated time [s] (default: the scenario's)")
     parser.add_argument("--variants", default=None, help="comma-separated subset of the scenario's variants")
     parser.add_argument("--no-mcap", action="store_true", help="do not write sim.mcap")
+    parser.add_argument("--kernel", default="numpy",
+                        help="MPSMC kernel: numpy (default) or native (the compiled tick; not with the forbidden box)")
+    parser.add_argument("--hierarchy", default="cascade",
+                        help="QP hierarchy: cascade (default, chapter 2's multipliers) or daqp (one DAQP call)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -66,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
         if args.duration is not None and not (np.isfinite(args.duration) and args.duration > 0):
             raise ConfigError("duration", f"must be > 0 [s], got {args.duration}")
         variants = tuple(args.variants.split(",")) if args.variants else None
-        results = run_scenario(sc.name, args.duration, variants)
+        results = run_scenario(sc.name, args.duration, variants, kernel=args.kernel, hierarchy=args.hierarchy)
     except ConfigError as exc:
         print(f"teleop sim: {exc}", file=sys.stderr)
         return 2

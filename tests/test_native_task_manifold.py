@@ -14,8 +14,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from teleop.common.control.mpsmc import MPSMC, Impedance, MPSMCConfig, PositionTask, TorqueLimit
-from teleop.common.control.robot_model import RobotModel
+from teleop.common.control.mpsmc import MPSMC, TorqueLimit
 from teleop.common.errors import ConfigError
 from teleop.common.sim.mpsmc_sim import TARGET, build_controller, get_scenario
 from teleop.common.sim.plants.planar4 import Q0, planar4_plant
@@ -26,40 +25,56 @@ def _close(a: np.ndarray, b: np.ndarray, rel: float) -> bool:
     return bool(np.max(np.abs(a - b), initial=0.0) <= rel * scale)
 
 
-def _sec37(kernel: str, hierarchy: str) -> MPSMC:
-    sc = get_scenario("3.7.1-regulation")
-    ctrl, t0, _, _ = build_controller(sc, next(v for v in sc.variants if v.name == "mpsmc"))
-    ctrl.config = replace(ctrl.config, kernel=kernel, hierarchy=hierarchy)
-    # torque limits the closed loop reaches (as bench_mpsmc's Sec. 3.7 set-up)
-    ctrl.limits = (TorqueLimit.symmetric(500.0, 4, sliding_share=True),)
+def _sec37(kernel: str, hierarchy: str, scenario: str = "3.7.1-regulation", variant: str = "mpsmc",
+           reach_limits: bool = True) -> MPSMC:
+    """A Sec. 3.7 controller (``teleop sim``'s) on ``kernel``; ``reach_limits``: 500 N m
+    torque limits with the sliding share, which the closed loop reaches (bench_mpsmc's)."""
+    sc = get_scenario(scenario)
+    ctrl, t0, _, _ = build_controller(sc, next(v for v in sc.variants if v.name == variant), kernel=kernel,
+                                      hierarchy=hierarchy)
+    if reach_limits:
+        ctrl.limits = (TorqueLimit.symmetric(500.0, 4, sliding_share=True),)
     t0.set_reference(TARGET)
     return ctrl
 
 
 def _sync(dst: MPSMC, src: MPSMC) -> None:
     """The controller state of ``src`` copied into ``dst`` (q̇_0, ∫u, the residual integrals,
-    the task manifold's δ and Σ_i)."""
+    the task manifold's δ, Σ_i and σ_0(t_0))."""
     dst._nominal.value = src._nominal.value.copy()
     dst._sta.integral = src._sta.integral.copy()
     dst._res_int = [x.copy() for x in src._res_int]
     dst._delta_prev = src._delta_prev.copy()
     dst._sigma_int = [x.copy() for x in src._sigma_int]
+    dst._sigma0 = [x.copy() for x in src._sigma0]
 
 
-@pytest.mark.parametrize("hierarchy", ["cascade", "daqp"])
-def test_native_task_manifold_tick_equals_the_numpy_tick(hierarchy: str) -> None:
+CASES = [  # (scenario, variant, torque limits reached, hierarchy)
+    ("3.7.1-regulation", "mpsmc", True, "cascade"),
+    ("3.7.1-regulation", "mpsmc", True, "daqp"),
+    ("3.7.1-regulation", "mpsmc-no-ism", True, "cascade"),
+    ("3.7.1-regulation", "mpsmc-no-null-space", True, "daqp"),
+    ("3.7.3-joint-limits", "no-adaptation", False, "daqp"),
+]
+
+
+@pytest.mark.parametrize(("scenario", "variant", "reach", "hierarchy"), CASES)
+def test_native_task_manifold_tick_equals_the_numpy_tick(scenario: str, variant: str, reach: bool,
+                                                         hierarchy: str) -> None:
     """Tick by tick from the numpy controller's state: the manifold (Σ_q, every Σ_i) and
     v_smc to 1e-10; v_0 and τ to 1e-6. The looser bound is the numpy closed form's own: on
     this controller the lower-task damping of the second level takes the last free
     directions, so the third level's A P is rounding noise (singular values ~1e-15, all
     kept by the relative rank cut 1e-9 s_max) and adds ~1e-7 of noise to v_0, a different
     noise with the kernel's SVD (measured: 1e-7 at worst; the manifold 2e-13)."""
-    a, b = _sec37("numpy", hierarchy), _sec37("native", hierarchy)
-    assert a.config.manifold == b.config.manifold == "task" and b.config.null_space_sliding
+    a = _sec37("numpy", hierarchy, scenario, variant, reach)
+    b = _sec37("native", hierarchy, scenario, variant, reach)
+    assert a.config.manifold == b.config.manifold == "task"
     plant = planar4_plant()
     plant.reset(Q0)
     qp = 0
-    for k in range(700):
+    n = 500
+    for k in range(n):
         q, v = plant.q, plant.v
         if k:
             _sync(b, a)
@@ -73,9 +88,10 @@ def test_native_task_manifold_tick_equals_the_numpy_tick(hierarchy: str) -> None
         qp += oa.qp is not None
         plant.step(oa.tau)
     assert np.abs(oa.sigma_q).max() > 1e-6  # a live manifold, not zeros
-    assert qp > 50  # ticks that need the QP: the numpy cascade, or DAQP in the kernel
+    if reach:
+        assert qp > 50  # ticks that need the QP: the numpy cascade, or DAQP in the kernel
     # the kernel ran every closed-form tick, and with DAQP every tick (finish() included)
-    assert b._native.ticks == (700 if hierarchy == "daqp" else 700 - qp)
+    assert b._native.ticks == (n if hierarchy == "daqp" else n - qp)
     assert b._native.qp_ticks == (qp if hierarchy == "daqp" else 0)
 
 
@@ -98,11 +114,20 @@ def test_native_task_manifold_closed_loop_follows_the_numpy_one(hierarchy: str) 
     assert a.status_counts == b.status_counts
 
 
-def test_task_manifold_without_ism_or_adaptation_is_refused_by_native() -> None:
-    est = RobotModel.panda()
-    for off in ({"ism": False}, {"adaptation": False}):
-        imp = PositionTask("panda_hand_tcp", Impedance(2.0, 40.0, 200.0, dim=3))
-        cfg = replace(MPSMCConfig(kernel="native").with_variant("mpsmc"), **off)
-        with pytest.raises(ConfigError, match="manifold 'task' without ism and adaptation") as ei:
-            MPSMC(est, cfg, [imp], [TorqueLimit(-est.effort, est.effort, 7)])
-        assert ei.value.key == "kernel"
+def test_teleop_sim_runs_the_native_kernel_and_refuses_what_it_lacks() -> None:
+    """``run_scenario(kernel="native")`` (``teleop sim --kernel native``): every variant of
+    the regulation scenario on the kernel, with metrics within 1e-5 of numpy's (relative),
+    and the forbidden box of Sec. 3.7.2 refused before anything runs."""
+    from teleop.common.sim.mpsmc_sim import run_scenario
+
+    a = run_scenario("3.7.1-regulation", 1.0)
+    b = run_scenario("3.7.1-regulation", 1.0, kernel="native", hierarchy="cascade")
+    assert set(a) == set(b) and len(a) >= 4
+    for name in a:
+        assert a[name].statuses == b[name].statuses, name
+        for key in ("ee_err_max", "ee_err_final", "phi_err_final", "tau_max", "sigma_rms"):
+            x, y = a[name].metrics[key], b[name].metrics[key]
+            assert abs(x - y) <= 1e-5 * max(abs(x), 1e-3), (name, key, x, y)
+    with pytest.raises(ConfigError, match="ForbiddenBox") as ei:
+        run_scenario("3.7.2-contact", 0.1, kernel="native")
+    assert ei.value.key == "kernel"

@@ -346,10 +346,16 @@ def _angle(R: np.ndarray) -> float:
     return float(np.arctan2(R[1, 0], R[0, 0]))
 
 
-def build_controller(scenario: Scenario, variant: Variant) -> tuple[MPSMC, PositionTask, OrientationTask, PositionTask]:
-    """The controller of a variant, on the ESTIMATED model (tasks T0, T1, T2 of Table 3.2)."""
+def build_controller(scenario: Scenario, variant: Variant, *, kernel: str = "numpy",
+                     hierarchy: str = "cascade") -> tuple[MPSMC, PositionTask, OrientationTask, PositionTask]:
+    """The controller of a variant, on the ESTIMATED model (tasks T0, T1, T2 of Table 3.2).
+
+    ``kernel`` and ``hierarchy`` are :class:`MPSMCConfig`'s (the compiled tick, the QP
+    hierarchy in one DAQP call); a variant the native kernel does not implement (the
+    forbidden box of Sec. 3.7.3) is a :class:`ConfigError` on ``kernel`` here.
+    """
     base = MPSMCConfig(dt=TS, k1=15.0, k2=50.0, unit_eps=1e-3, fallback_damping=50.0)
-    cfg = replace(base.with_variant(variant.preset), **variant.config)
+    cfg = replace(base.with_variant(variant.preset), **variant.config, kernel=kernel, hierarchy=hierarchy)
     model = planar4_model()
     t0 = PositionTask(EE_FRAME, Impedance(1.0, 4.0, 4.0, dim=2), "xy", name="T0:ee")
     t1 = OrientationTask(EE_FRAME, Impedance(1.0, 4.0, 4.0, dim=1), "z", name="T1:phi")
@@ -367,8 +373,9 @@ def build_controller(scenario: Scenario, variant: Variant) -> tuple[MPSMC, Posit
     return ctrl, t0, t1, t2
 
 
-def run_variant(scenario: Scenario, variant: Variant, duration: float | None = None) -> RunResult:
-    """Simulate one variant.
+def run_variant(scenario: Scenario, variant: Variant, duration: float | None = None, *, kernel: str = "numpy",
+                hierarchy: str = "cascade") -> RunResult:
+    """Simulate one variant (``kernel``, ``hierarchy``: as :func:`build_controller`).
 
     Metrics (errors to the exact desired dynamics unless "target"):
         ``ee_err_max`` / ``ee_err_rms`` / ``ee_err_final`` [m]: |x - x_d| over the run,
@@ -388,7 +395,7 @@ def run_variant(scenario: Scenario, variant: Variant, duration: float | None = N
     walls = [Wall(EE_FRAME, (0.0, WALL_Y, 0.0), (0.0, 1.0, 0.0), 100.0, 350.0)] if scenario.wall else []
     plant = planar4_plant(TS, delay_steps=variant.plant_delay, walls=walls)
     plant.reset(Q0)
-    ctrl, t0, t1, t2 = build_controller(scenario, variant)
+    ctrl, t0, t1, t2 = build_controller(scenario, variant, kernel=kernel, hierarchy=hierarchy)
     x_start = plant.site_position(EE_FRAME)[:2]
     tracking = scenario.tracking if variant.tracking is None else variant.tracking
     traj = trapezoid(x_start, TARGET) if tracking else None
@@ -476,13 +483,20 @@ def _metrics(s: dict[str, np.ndarray], variant: Variant, scenario: Scenario, vio
     }
 
 
-def run_scenario(name: str, duration: float | None = None, variants: tuple[str, ...] | None = None) -> dict[str, RunResult]:
-    """Run every (or the named) variant(s) of a scenario; name -> :class:`RunResult`."""
+def run_scenario(name: str, duration: float | None = None, variants: tuple[str, ...] | None = None, *,
+                 kernel: str = "numpy", hierarchy: str = "cascade") -> dict[str, RunResult]:
+    """Run every (or the named) variant(s) of a scenario; name -> :class:`RunResult`.
+
+    ``kernel``, ``hierarchy``: as :func:`build_controller`; every controller is built (and
+    so checked) before the first variant runs.
+    """
     sc = get_scenario(name)
+    chosen = [v for v in sc.variants if variants is None or v.name in variants]
+    for v in chosen:  # a bad kernel or hierarchy fails before anything runs
+        build_controller(sc, v, kernel=kernel, hierarchy=hierarchy)
     out = {}
-    for v in sc.variants:
-        if variants is None or v.name in variants:
-            out[v.name] = run_variant(sc, v, duration)
+    for v in chosen:
+        out[v.name] = run_variant(sc, v, duration, kernel=kernel, hierarchy=hierarchy)
     if variants is not None and not out:
         raise ConfigError("variants", f"none of {variants} in {name}; known: {[v.name for v in sc.variants]}")
     return out

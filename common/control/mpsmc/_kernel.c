@@ -92,9 +92,11 @@ typedef struct {
     double Msym[MAXNV * MAXNV];
     /* the task manifold (3.61)-(3.62) (manifold = "task"): its switch, null-space sliding,
      * the pseudo-inverses' rcond; this tick's J_i, Sigma_i and delta, committed by tail() */
-    int tman, nss;
+    int tman, nss, ism, adapt;
     double rcond;
-    double Jk[MAXT][MAXM * MAXNV], sig[MAXT][MAXM], dcur[MAXNV];
+    /* sig: the integrals to commit; sigu: the Sigma_i used and returned (Sigma_0 with the
+     * no-ISM sigma_0(t_0) and the no-adaptation integral of I_0 added) */
+    double Jk[MAXT][MAXM * MAXNV], sig[MAXT][MAXM], sigu[MAXT][MAXM], dcur[MAXNV];
 } Kernel;
 
 /* ------------------------------------------------------------------ arrays */
@@ -313,15 +315,17 @@ static int tail(Kernel *self, const double *M, const double *v0, const double *v
     return saturated;
 }
 
-/* Sigma_q of the task manifold (3.61)-(3.62), controller.py MPSMC._task_manifold with ism and
- * adaptation (the only case packed): Sigma_i = Sigma_i + M_i (J_i (delta - delta_prev)), delta =
- * q_dot_sigma - q_dot_0, into self->sig (committed by tail()); then sliding.py null_space_sum over
- * the levels (every level with null-space sliding, else the first):
+/* Sigma_q of the task manifold (3.61)-(3.62), controller.py MPSMC._task_manifold: Sigma_i =
+ * Sigma_i + M_i (J_i (delta - delta_prev)), delta = q_dot_sigma - q_dot_0, into self->sig
+ * (committed by tail()); the impedance task's manifold used is that plus [no ISM] sigma_0(t_0)
+ * (sig0) plus [no adaptation] the integral of I_0(v_0) (res0), into self->sigu; then
+ * sliding.py null_space_sum over the levels (every level with null-space sliding, else the
+ * first):
  *   out = J_0^+ w_0,  out += (J_l P)^+ (w_l - J_l out),  P -= (J_l P)^+ (J_l P),
  * w_l the stacked M_i^-1 Sigma_i, each pseudo-inverse by SVD with numpy.linalg.pinv's cut-off
  * (singular values <= rcond * s_max dropped). Returns 0, or 1 when an SVD fails. */
 static int task_manifold(Kernel *self, const double *vs, const double *q0d, const double *dprev,
-                         double *const *sigint, double *out) {
+                         double *const *sigint, const double *sig0, const double *res0, double *out) {
     const int nv = self->nv;
     double dd[MAXNV];
     for (int j = 0; j < nv; j++) {
@@ -336,6 +340,10 @@ static int task_manifold(Kernel *self, const double *vs, const double *q0d, cons
             double mj = 0.0;
             for (int k = 0; k < T->m; k++) mj += T->Mi[i * T->m + k] * Jd[k];
             self->sig[t][i] = sigint[t][i] + mj;
+            double su = self->sig[t][i];
+            if (t == 0 && !self->ism) su = su + sig0[i];
+            if (t == 0 && !self->adapt) su = su + res0[i];
+            self->sigu[t][i] = su;
         }
     }
     const int nl = self->nss ? self->nlevel : 1;
@@ -350,7 +358,7 @@ static int task_manifold(Kernel *self, const double *vs, const double *q0d, cons
             for (int i = 0; i < T->m; i++, R++) {
                 memcpy(self->Ab + R * nv, self->Jk[t] + i * nv, sizeof(double) * nv);
                 double wi = 0.0;
-                for (int k = 0; k < T->m; k++) wi += T->Minv[i * T->m + k] * self->sig[t][k];
+                for (int k = 0; k < T->m; k++) wi += T->Minv[i * T->m + k] * self->sigu[t][k];
                 w[R] = wi;
             }
         }
@@ -525,6 +533,8 @@ static int Kernel_init(Kernel *self, PyObject *args, PyObject *kw) {
     }
     self->tman = PI_();
     self->nss = PI_();
+    self->ism = PI_();
+    self->adapt = PI_();
     self->rcond = PD_();
     if (self->tman) {
         for (int t = 0; t < self->ntask; t++) {
@@ -532,7 +542,8 @@ static int Kernel_init(Kernel *self, PyObject *args, PyObject *kw) {
             for (int i = 0; i < T->m * T->m; i++) T->Minv[i] = PD_();
             out_len += T->m;
         }
-        nargs += 1 + self->ntask; /* delta_prev, then each task's Sigma_i integral */
+        /* delta_prev, each task's Sigma_i integral, then sigma_0(t_0) (or None) without ISM */
+        nargs += 1 + self->ntask + (self->ism ? 0 : 1);
     }
     NEED(!short_ && ii == ni && di == nd, "parameters do not match their layout");
     self->nargs = nargs;
@@ -556,7 +567,8 @@ fail:
  * inputs of an orientation task: log3(R R_r^T) (3), J, Jdot_qdot, J v, omega_r (3), omega_dot_r (3), F (m)
  * inputs of a joint task:        q_r, qd_r, qdd_r, F (m each)
  *
- * then, with the task manifold: delta_prev (nv), each task's Sigma_i integral (m), both written.
+ * then, with the task manifold: delta_prev (nv), each task's Sigma_i integral (m), both written,
+ * and without ISM sigma_0(t_0) of the impedance task (m_0; None on the first tick: this tick's).
  *
  * Returns, with the state committed, (saturated, tau, tau_requested, v_0, v_smc, Sigma_q,
  * (I_i(v_0), ...), (e_i, ...), (sigma0_i, ...), (Sigma_i, ...) (task manifold, else ())),
@@ -669,10 +681,15 @@ static PyObject *Kernel_step(Kernel *self, PyObject *const *args, Py_ssize_t nar
 
     /* the task manifold's state (read here, written by tail() on a committed tick) */
     double *dprev = NULL, *sigint[MAXT] = {NULL};
+    const double *sig0 = s0_out[0]; /* sigma_0(t_0): this tick's on the first tick (None) */
     if (self->tman) {
         if (!(dprev = get(&B, args[a++], nv, 1, "delta_prev"))) goto fail;
         for (int t = 0; t < self->ntask; t++)
             if (!(sigint[t] = get(&B, args[a++], self->task[t].m, 1, "task manifold integral"))) goto fail;
+        if (!self->ism) {
+            PyObject *o = args[a++];
+            if (o != Py_None && !(sig0 = get(&B, o, T0->m, 0, "sigma_0(t_0)"))) goto fail;
+        }
     }
 
     /* ---- sliding variable (3.46) or (3.61)-(3.62), and super-twisting (3.55)/(4.4) with (3.80) */
@@ -682,7 +699,7 @@ static PyObject *Kernel_step(Kernel *self, PyObject *const *args, Py_ssize_t nar
     } else {
         if (self->tman) {
             double ssum = 0.0;
-            if (task_manifold(self, vs, q0d, dprev, sigint, s) != 0) {
+            if (task_manifold(self, vs, q0d, dprev, sigint, sig0, res_int[0], s) != 0) {
                 code = 1;
                 goto done;
             }
@@ -692,7 +709,7 @@ static PyObject *Kernel_step(Kernel *self, PyObject *const *args, Py_ssize_t nar
                 goto done;
             }
             for (int t = 0; t < self->ntask; t++) /* this tick's Sigma_i, as ControlOutput.task_sigma */
-                memcpy(PyArray_DATA((PyArrayObject *)outs[5 + 3 * self->ntask + t]), self->sig[t],
+                memcpy(PyArray_DATA((PyArrayObject *)outs[5 + 3 * self->ntask + t]), self->sigu[t],
                        sizeof(double) * self->task[t].m);
         } else {
             for (int j = 0; j < nv; j++) s[j] = vs[j] - q0d[j];
@@ -988,7 +1005,7 @@ static PyObject *Kernel_finish(Kernel *self, PyObject *const *args, Py_ssize_t n
         res_out[t] = OUT(5 + 3 * t);
         memcpy(OUT(6 + 3 * t), self->e[t], sizeof(double) * self->task[t].m);
         memcpy(OUT(7 + 3 * t), self->s0[t], sizeof(double) * self->task[t].m);
-        if (self->tman) memcpy(OUT(5 + 3 * nt + t), self->sig[t], sizeof(double) * self->task[t].m);
+        if (self->tman) memcpy(OUT(5 + 3 * nt + t), self->sigu[t], sizeof(double) * self->task[t].m);
     }
 #undef OUT
     int saturated = tail(self, self->sv_M, v0, self->sv_vsmc, self->sv_bias, self->sv_u, tau, tau_req, res_out,

@@ -34,7 +34,7 @@ not bit for bit: the default stays ``"numpy"``, which the lockstep golden digest
 
 Supported: tasks :class:`PositionTask`, :class:`OrientationTask`, :class:`JointTask`
 (exact types), limits :class:`TorqueLimit` and :class:`JointPositionLimit` (exact types),
-manifold ``"joint"``, or ``"task"`` with ``ism`` and ``adaptation`` (Sec. 3.7's), either super-twisting law, with or without sliding, friction and
+manifold ``"joint"`` or ``"task"`` (Sec. 3.7's, with or without ISM, adaptation and null-space sliding), either super-twisting law, with or without sliding, friction and
 delay prediction. Anything else raises :class:`ConfigError` on ``kernel``. Tasks,
 impedances, weights and limits are packed when the controller is built (and again when
 ``config`` or ``limits`` is replaced); references and forces are read every tick.
@@ -99,9 +99,7 @@ class NativeKernel:
         cfg = ctrl.config
         nv = ctrl.nv
         why = []
-        if cfg.manifold == "task" and not (cfg.ism and cfg.adaptation):
-            why.append("manifold 'task' without ism and adaptation (only with both)")
-        elif cfg.manifold not in ("joint", "task"):
+        if cfg.manifold not in ("joint", "task"):
             why.append(f"manifold {cfg.manifold!r} (only 'joint' and 'task')")
         if not isinstance(ctrl.model, RobotModel):
             why.append(f"model {type(ctrl.model).__name__} (only RobotModel)")
@@ -158,7 +156,8 @@ class NativeKernel:
         #: the task manifold (3.61)-(3.62): its state (ctrl._delta_prev, ctrl._sigma_int) is
         #: handed to every step and finish
         self._tman = cfg.manifold == "task"
-        ip += [int(self._tman), int(cfg.null_space_sliding)]
+        self._ism = bool(cfg.ism)
+        ip += [int(self._tman), int(cfg.null_space_sliding), int(cfg.ism), int(cfg.adaptation)]
         dp.append(cfg.pinv_rcond)
         if self._tman:
             for li, group in enumerate(ctrl.levels):
@@ -224,7 +223,10 @@ class NativeKernel:
             else:
                 args += (res_int[k], ref[0], ref[1], ref[2], task._force)
         manifold = (ctrl._delta_prev, *ctrl._sigma_int) if self._tman else ()
-        r = self._k.step(*args, *manifold)
+        if self._tman and not self._ism:  # sigma_0(t_0); None: this (first) tick's
+            r = self._k.step(*args, *manifold, ctrl._sigma0[0] if ctrl._sigma0 else None)
+        else:
+            r = self._k.step(*args, *manifold)
         qp = None
         qp_status = ctrl._closed_form_status
         if r == 2 and self._lay is not None:  # a limit row fails: the lifted hierarchy is filled
