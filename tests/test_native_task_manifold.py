@@ -49,18 +49,21 @@ def _sync(dst: MPSMC, src: MPSMC) -> None:
     dst._sigma0 = [x.copy() for x in src._sigma0]
 
 
-CASES = [  # (scenario, variant, torque limits reached, hierarchy)
-    ("3.7.1-regulation", "mpsmc", True, "cascade"),
-    ("3.7.1-regulation", "mpsmc", True, "daqp"),
-    ("3.7.1-regulation", "mpsmc-no-ism", True, "cascade"),
-    ("3.7.1-regulation", "mpsmc-no-null-space", True, "daqp"),
-    ("3.7.3-joint-limits", "no-adaptation", False, "daqp"),
+CASES = [  # (scenario, variant, 500 N m torque limits, hierarchy, ticks that need the QP at least)
+    ("3.7.1-regulation", "mpsmc", True, "cascade", 50),  # measured 87 of 500
+    ("3.7.1-regulation", "mpsmc", True, "daqp", 50),  # 92
+    ("3.7.1-regulation", "mpsmc-no-ism", True, "cascade", 200),  # 442
+    ("3.7.1-regulation", "mpsmc-no-null-space", True, "daqp", 50),  # 75
+    ("3.7.3-joint-limits", "no-adaptation", False, "daqp", 200),  # 313: the joint limits
+    ("3.7.2-contact", "regulation", False, "cascade", 20),  # 42: the forbidden box
+    ("3.7.2-contact", "tracking", False, "daqp", 20),  # 42
+    ("3.7.4-delay-contact", "delay", False, "daqp", 20),  # 42
 ]
 
 
-@pytest.mark.parametrize(("scenario", "variant", "reach", "hierarchy"), CASES)
+@pytest.mark.parametrize(("scenario", "variant", "reach", "hierarchy", "min_qp"), CASES)
 def test_native_task_manifold_tick_equals_the_numpy_tick(scenario: str, variant: str, reach: bool,
-                                                         hierarchy: str) -> None:
+                                                         hierarchy: str, min_qp: int) -> None:
     """Tick by tick from the numpy controller's state: the manifold (Σ_q, every Σ_i) and
     v_smc to 1e-10; v_0 and τ to 1e-6. The looser bound is the numpy closed form's own: on
     this controller the lower-task damping of the second level takes the last free
@@ -88,8 +91,7 @@ def test_native_task_manifold_tick_equals_the_numpy_tick(scenario: str, variant:
         qp += oa.qp is not None
         plant.step(oa.tau)
     assert np.abs(oa.sigma_q).max() > 1e-6  # a live manifold, not zeros
-    if reach:
-        assert qp > 50  # ticks that need the QP: the numpy cascade, or DAQP in the kernel
+    assert qp >= min_qp  # ticks that need the QP: the numpy cascade, or DAQP in the kernel
     # the kernel ran every closed-form tick, and with DAQP every tick (finish() included)
     assert b._native.ticks == (n if hierarchy == "daqp" else n - qp)
     assert b._native.qp_ticks == (qp if hierarchy == "daqp" else 0)
@@ -114,20 +116,28 @@ def test_native_task_manifold_closed_loop_follows_the_numpy_one(hierarchy: str) 
     assert a.status_counts == b.status_counts
 
 
-def test_teleop_sim_runs_the_native_kernel_and_refuses_what_it_lacks() -> None:
-    """``run_scenario(kernel="native")`` (``teleop sim --kernel native``): every variant of
-    the regulation scenario on the kernel, with metrics within 1e-5 of numpy's (relative),
-    and the forbidden box of Sec. 3.7.2 refused before anything runs."""
+@pytest.mark.parametrize("scenario", ["3.7.1-regulation", "3.7.2-contact"])
+def test_teleop_sim_runs_the_native_kernel(scenario: str) -> None:
+    """``run_scenario(kernel="native")`` (``teleop sim --kernel native``): every variant on
+    the kernel (the wall and forbidden box of 3.7.2 included), with metrics within 1e-5 of
+    numpy's (relative) and the same tick statuses."""
     from teleop.common.sim.mpsmc_sim import run_scenario
 
-    a = run_scenario("3.7.1-regulation", 1.0)
-    b = run_scenario("3.7.1-regulation", 1.0, kernel="native", hierarchy="cascade")
-    assert set(a) == set(b) and len(a) >= 4
+    a = run_scenario(scenario, 1.0)
+    b = run_scenario(scenario, 1.0, kernel="native", hierarchy="cascade")
+    assert set(a) == set(b) and len(a) >= 2
     for name in a:
         assert a[name].statuses == b[name].statuses, name
-        for key in ("ee_err_max", "ee_err_final", "phi_err_final", "tau_max", "sigma_rms"):
+        for key in ("ee_err_max", "ee_err_final", "phi_err_final", "tau_max", "sigma_rms", "forbidden_violation"):
             x, y = a[name].metrics[key], b[name].metrics[key]
             assert abs(x - y) <= 1e-5 * max(abs(x), 1e-3), (name, key, x, y)
-    with pytest.raises(ConfigError, match="ForbiddenBox") as ei:
-        run_scenario("3.7.2-contact", 0.1, kernel="native")
+
+
+def test_a_limit_the_kernel_lacks_is_refused_at_construction() -> None:
+    from teleop.common.control.mpsmc import LinearInequality
+
+    ctrl = _sec37("numpy", "cascade")
+    with pytest.raises(ConfigError, match="LinearInequality") as ei:
+        MPSMC(ctrl.model, replace(ctrl.config, kernel="native"), [ctrl.levels[0], ctrl.levels[1], ctrl.levels[2]],
+              [LinearInequality(np.eye(4), np.ones(4))])
     assert ei.value.key == "kernel"

@@ -50,7 +50,8 @@ static dgesdd_t dgesdd_ = NULL;
 #define NOUT_MAX (5 + 4 * MAXT)
 
 enum { K_POSITION = 0, K_ORIENTATION = 1, K_JOINT = 2 };
-enum { L_TORQUE = 0, L_JOINT = 1 };
+enum { L_TORQUE = 0, L_JOINT = 1, L_BOX = 2 };
+#define MAXBF 4 /* frames of one forbidden box */
 
 typedef struct {
     int kind, m, level;
@@ -61,8 +62,10 @@ typedef struct {
 } Task;
 
 typedef struct {
-    int kind, share;
-    double lo[MAXNV], hi[MAXNV], horizon;
+    int kind, share; /* share: the sliding share (torque), the number of frames (box) */
+    double lo[MAXNV], hi[MAXNV], horizon; /* the box: its corners (3 each) */
+    /* the box's rows of this tick, one per frame: g v_0 <= h */
+    double g[MAXBF][MAXNV], h[MAXBF];
 } Limit;
 
 typedef struct {
@@ -267,8 +270,11 @@ static void Kernel_dealloc(Kernel *self) {
 
 /* rows of the lifted hierarchy's hard block that carry x: 2 nv per limit, then each level's
  * objective rows (its tasks, then the lower-task damping rows of levels > 0) */
+static int limit_rows(const Limit *L, int nv) { return L->kind == L_BOX ? L->share : 2 * nv; }
+
 static int qp_rows(const Kernel *self) {
-    int r = 2 * self->nv * self->nlim;
+    int r = 0;
+    for (int k = 0; k < self->nlim; k++) r += limit_rows(&self->lim[k], self->nv);
     for (int l = 0; l < self->nlevel; l++) {
         for (int t = self->level_first[l]; t < self->level_first[l + 1]; t++) r += self->task[t].m;
         if (l > 0 && self->lam > 0) r += self->nv;
@@ -528,8 +534,14 @@ static int Kernel_init(Kernel *self, PyObject *args, PyObject *kw) {
         L->kind = PI_();
         L->share = PI_();
         L->horizon = PD_();
-        for (int j = 0; j < nv; j++) L->lo[j] = PD_();
-        for (int j = 0; j < nv; j++) L->hi[j] = PD_();
+        NEED(L->kind >= 0 && L->kind <= 2, "bad limit kind");
+        const int nb = L->kind == L_BOX ? 3 : nv;
+        for (int j = 0; j < nb; j++) L->lo[j] = PD_();
+        for (int j = 0; j < nb; j++) L->hi[j] = PD_();
+        if (L->kind == L_BOX) {
+            NEED(L->share >= 1 && L->share <= MAXBF, "bad number of forbidden-box frames");
+            nargs += 4 * L->share; /* per frame: p, J, J v, Jdot_qdot */
+        }
     }
     self->tman = PI_();
     self->nss = PI_();
@@ -691,6 +703,41 @@ static PyObject *Kernel_step(Kernel *self, PyObject *const *args, Py_ssize_t nar
             if (o != Py_None && !(sig0 = get(&B, o, T0->m, 0, "sigma_0(t_0)"))) goto fail;
         }
     }
+    /* the forbidden boxes' rows (limits.py ForbiddenBox.inequality): per frame the face of
+     * largest signed distance, n^T p <= off, as n^T J v_0 <= 4/h^2 (off - n^T p - h n^T J v)
+     * - n^T Jdot_qdot (n = +-e_k: the rows are +-J's row k) */
+    for (int k = 0; k < self->nlim; k++) {
+        Limit *L = &self->lim[k];
+        if (L->kind != L_BOX) continue;
+        const double cc = 4.0 / (L->horizon * L->horizon);
+        for (int f = 0; f < L->share; f++) {
+            double *p3, *J6, *w6, *a6;
+            if (!(p3 = get(&B, args[a++], 3, 0, "box frame p")) || !(J6 = get(&B, args[a++], 6 * nv, 0, "box frame J")) ||
+                !(w6 = get(&B, args[a++], 6, 0, "box frame J v")) || !(a6 = get(&B, args[a++], 6, 0, "box frame Jdot_qdot")))
+                goto fail;
+            double best = -INFINITY, sgn = 0.0, off = 0.0;
+            int kb = -1;
+            for (int q = 0; q < 3; q++)
+                for (int side = 0; side < 2; side++) {
+                    const double sign = side ? -1.0 : 1.0, bound = side ? L->lo[q] : L->hi[q];
+                    if (!isfinite(bound)) continue;
+                    const double d = sign * (p3[q] - bound);
+                    if (d > best) {
+                        best = d;
+                        kb = q;
+                        sgn = -sign;
+                        off = -sign * bound;
+                    }
+                }
+            if (kb < 0) { /* no finite face: an empty row (0 <= 0), as the zero normal gives */
+                for (int c = 0; c < nv; c++) L->g[f][c] = 0.0;
+                L->h[f] = cc * (0.0 - 0.0 - L->horizon * 0.0) - 0.0;
+                continue;
+            }
+            for (int c = 0; c < nv; c++) L->g[f][c] = sgn * J6[kb * nv + c];
+            L->h[f] = cc * (off - sgn * p3[kb] - L->horizon * (sgn * w6[kb])) - sgn * a6[kb];
+        }
+    }
 
     /* ---- sliding variable (3.46) or (3.61)-(3.62), and super-twisting (3.55)/(4.4) with (3.80) */
     double u[MAXNV];
@@ -835,6 +882,17 @@ static PyObject *Kernel_step(Kernel *self, PyObject *const *args, Py_ssize_t nar
         matvec(M, v0, Bv, nv, nv);
         for (int k = 0; k < self->nlim && code == 0; k++) {
             const Limit *L = &self->lim[k];
+            if (L->kind == L_BOX) {
+                for (int f = 0; f < L->share; f++) {
+                    double gv = 0.0;
+                    for (int c = 0; c < nv; c++) gv += L->g[f][c] * v0[c];
+                    if (!(gv <= L->h[f])) {
+                        code = 2;
+                        break;
+                    }
+                }
+                continue;
+            }
             for (int j = 0; j < nv; j++) {
                 int ok;
                 if (L->kind == L_TORQUE) {
@@ -858,6 +916,14 @@ static PyObject *Kernel_step(Kernel *self, PyObject *const *args, Py_ssize_t nar
             int row = 0;
             for (int k = 0; k < self->nlim; k++) { /* [G; -G] v_0 <= [up; -lo]: limits.py's inequality() */
                 const Limit *L = &self->lim[k];
+                if (L->kind == L_BOX) {
+                    for (int f = 0; f < L->share; f++, row++) {
+                        double *g = QA + (size_t)row * N;
+                        for (int c = 0; c < nv; c++) g[c] = L->g[f][c];
+                        bu[row] = qp_bound(L->h[f]);
+                    }
+                    continue;
+                }
                 for (int side = 0; side < 2; side++) {
                     const double sg = side ? -1.0 : 1.0;
                     for (int j = 0; j < nv; j++, row++) {

@@ -33,7 +33,7 @@ goes to the numpy tick (and its slack-relaxed retry). Results equal the numpy pa
 not bit for bit: the default stays ``"numpy"``, which the lockstep golden digests pin.
 
 Supported: tasks :class:`PositionTask`, :class:`OrientationTask`, :class:`JointTask`
-(exact types), limits :class:`TorqueLimit` and :class:`JointPositionLimit` (exact types),
+(exact types), limits :class:`TorqueLimit`, :class:`JointPositionLimit` and :class:`ForbiddenBox` (exact types),
 manifold ``"joint"`` or ``"task"`` (Sec. 3.7's, with or without ISM, adaptation and null-space sliding), either super-twisting law, with or without sliding, friction and
 delay prediction. Anything else raises :class:`ConfigError` on ``kernel``. Tasks,
 impedances, weights and limits are packed when the controller is built (and again when
@@ -48,7 +48,7 @@ import numpy as np
 import pinocchio as pin
 from teleop.common.control.mpsmc.controller import ControlOutput
 from teleop.common.control.mpsmc.controller import log as _log
-from teleop.common.control.mpsmc.limits import JointPositionLimit, TorqueLimit
+from teleop.common.control.mpsmc.limits import ForbiddenBox, JointPositionLimit, TorqueLimit
 from teleop.common.control.mpsmc.tasks import JointTask, OrientationTask, PositionTask
 from teleop.common.control.robot_model import RobotModel
 from teleop.common.errors import ConfigError
@@ -56,7 +56,8 @@ from teleop.common.errors import ConfigError
 __all__ = ["NativeKernel", "available"]
 
 _KINDS = {PositionTask: 0, OrientationTask: 1, JointTask: 2}
-_LIMITS = {TorqueLimit: 0, JointPositionLimit: 1}
+_LIMITS = {TorqueLimit: 0, JointPositionLimit: 1, ForbiddenBox: 2}
+_MAXBF = 4  # frames of one forbidden box
 _MAXNV, _MAXM, _MAXT, _MAXL, _MAXLIM = 12, 12, 6, 4, 4
 
 
@@ -121,6 +122,8 @@ class NativeKernel:
                 why.append(f"limit {lim.name!r} of type {type(lim).__name__}")
             elif type(lim) is JointPositionLimit and lim.lower.shape != (nv,):
                 why.append(f"limit {lim.name!r} with bounds of shape {lim.lower.shape}")
+            elif type(lim) is ForbiddenBox and not 1 <= len(lim.frames) <= _MAXBF:
+                why.append(f"limit {lim.name!r} on {len(lim.frames)} frames (1 to {_MAXBF})")
         if why:
             raise ConfigError("kernel", "the native kernel does not implement: " + "; ".join(why) + "; use kernel = 'numpy'")
         ip: list[int] = [nv, len(ctrl.tasks), len(ctrl.levels), int(cfg.sliding),
@@ -149,6 +152,9 @@ class NativeKernel:
             if type(lim) is TorqueLimit:
                 ip += [0, int(lim.sliding_share)]
                 dp.append(0.0)
+            elif type(lim) is ForbiddenBox:
+                ip += [2, len(lim.frames)]
+                dp.append(lim.horizon)
             else:
                 ip += [1, 0]
                 dp.append(lim.horizon)
@@ -172,10 +178,15 @@ class NativeKernel:
         self.limits = ctrl.limits
         self._tasks = tuple((t, _KINDS[type(t)]) for t in ctrl.tasks)
         # the frames the tasks read, each once (RobotModel.compute_views), and each task's index
-        names = list(dict.fromkeys(t.frame for t, kind in self._tasks if kind != 2))
-        self._model = ctrl.model
-        self._fids = tuple(ctrl.model.frame_id(f) for f in names)
-        self._frame_of = tuple(names.index(t.frame) if kind != 2 else -1 for t, kind in self._tasks)
+        model = ctrl.model
+        box_frames = [f for lim in ctrl.limits if type(lim) is ForbiddenBox for f in lim.frames]
+        fids = list(dict.fromkeys([model.frame_id(t.frame) for t, kind in self._tasks if kind != 2]
+                                  + [model.frame_id(f) for f in box_frames]))
+        self._model = model
+        self._fids = tuple(fids)
+        self._frame_of = tuple(fids.index(model.frame_id(t.frame)) if kind != 2 else -1 for t, kind in self._tasks)
+        #: the forbidden boxes' frames, in limit order, as indices into the frames read
+        self._box_frames = tuple(fids.index(model.frame_id(f)) for f in box_frames)
         self._dims = tuple(t.dim for t in ctrl.tasks)
         #: ticks this kernel computed (the others ran the numpy tick)
         self.ticks = 0
@@ -188,7 +199,8 @@ class NativeKernel:
             self._lex = ctrl._lexqp()
             damp = nv if cfg.lower_task_damping > 0 else 0
             sizes = tuple((sum(t.dim for t in g) + (damp if li > 0 else 0), 0) for li, g in enumerate(ctrl.levels))
-            self._lay = LiftedLayout(nv, 0, 2 * nv * len(ctrl.limits), sizes)
+            m_in = sum(len(lim.frames) if type(lim) is ForbiddenBox else 2 * nv for lim in ctrl.limits)
+            self._lay = LiftedLayout(nv, 0, m_in, sizes)
             self._k.bind_qp(self._lay.A, self._lay.bu, self._lay.bl)
             if self._k.qp_rows != self._lay.m_in + sum(a for a, _ in sizes):  # pragma: no cover - layout mismatch
                 raise ConfigError("kernel", f"native QP layout mismatch: {self._k.qp_rows} rows")
@@ -223,10 +235,13 @@ class NativeKernel:
             else:
                 args += (res_int[k], ref[0], ref[1], ref[2], task._force)
         manifold = (ctrl._delta_prev, *ctrl._sigma_int) if self._tman else ()
+        args += manifold
         if self._tman and not self._ism:  # sigma_0(t_0); None: this (first) tick's
-            r = self._k.step(*args, *manifold, ctrl._sigma0[0] if ctrl._sigma0 else None)
-        else:
-            r = self._k.step(*args, *manifold)
+            args.append(ctrl._sigma0[0] if ctrl._sigma0 else None)
+        for i in self._box_frames:  # p, J, J v, Jdot_qdot of each forbidden-box frame
+            _, p, J, a, w = frames[i]
+            args += (p, J, w, a)
+        r = self._k.step(*args)
         qp = None
         qp_status = ctrl._closed_form_status
         if r == 2 and self._lay is not None:  # a limit row fails: the lifted hierarchy is filled
