@@ -15,7 +15,8 @@ fresh interpreter per version:
 
 The revision is exported with ``git archive`` into a temporary folder laid out as
 the ``teleop`` namespace and put first on ``PYTHONPATH`` (the editable install of
-this checkout comes after it on the import path). The benchmark scripts themselves are
+this checkout comes after it on the import path); its compiled kernels are built from its
+own C sources with its ``setup.py``. The benchmark scripts themselves are
 this checkout's in both cases.
 
 Run:  ``.venv/bin/python benchmarks/bench_cpu_compare.py [--baseline main] [--rounds 3] [--ticks 1200]
