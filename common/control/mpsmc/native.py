@@ -14,16 +14,17 @@ kernel fuses:
 * the friction estimate (3.78) and the bias n̂ + τ̂_f - J_0ᵀ F̂ of (3.2);
 * the closed-form hierarchy (3.64)/(2.1), one LAPACK ``dgesdd`` per level (the routine
   and workspace of the numpy path's :func:`~teleop.common.control.hqp._svd`);
-* the torque (3.65b)/(3.68) and joint-range (3.65c) rows checked on that v_0;
+* the torque (3.65b)/(3.68), joint-range (3.65c) and forbidden-box rows checked on that v_0;
 * τ = B̂ (v_0 + v_smc) + bias (3.2), clipped, and the state updates.
 
 What stays in Python: pinocchio's algorithms (:meth:`RobotModel.compute_views`: the same
-``computeAllTerms`` as :meth:`RobotModel.compute`, with B(q), n(q, q̇) and the tasks' frame
-terms handed to the kernel as views into pinocchio's data, no snapshot copied; the kernel
-makes B(q) symmetric from its upper triangle as ``compute()`` does), the task references, ``log3`` of the orientation error (pinocchio), the
-delay prediction (3.72)-(3.77), and every tick whose closed form fails a limit row: the
-kernel then changes nothing and the numpy tick runs the QP cascade (3.65)-(3.67) from
-:meth:`RobotModel.snapshot` of the same terms. With ``hierarchy = "daqp"`` such a tick stays here instead: the kernel
+``computeAllTerms`` as :meth:`RobotModel.compute`, with B(q), n(q, q̇) and the frame terms
+handed to the kernel as views into pinocchio's data, no snapshot copied; the kernel makes
+B(q) symmetric from its upper triangle as ``compute()`` does), the task references,
+``log3`` of the orientation error (pinocchio), the delay prediction (3.72)-(3.77), and
+every tick whose closed form fails a limit row: the kernel then changes nothing and the
+numpy tick runs the QP cascade (3.65)-(3.67) from :meth:`RobotModel.snapshot` of the same
+terms. With ``hierarchy = "daqp"`` such a tick stays here instead: the kernel
 writes the lifted hierarchy of :mod:`~teleop.common.control.lexqp` (the limit rows of
 ``inequality()``, each level's objective rows and lower-task damping) into the arrays
 bound with ``bind_qp``, one DAQP call solves it, and ``finish(v_0)`` completes the tick
@@ -33,8 +34,10 @@ goes to the numpy tick (and its slack-relaxed retry). Results equal the numpy pa
 not bit for bit: the default stays ``"numpy"``, which the lockstep golden digests pin.
 
 Supported: tasks :class:`PositionTask`, :class:`OrientationTask`, :class:`JointTask`
-(exact types), limits :class:`TorqueLimit`, :class:`JointPositionLimit` and :class:`ForbiddenBox` (exact types),
-manifold ``"joint"`` or ``"task"`` (Sec. 3.7's, with or without ISM, adaptation and null-space sliding), either super-twisting law, with or without sliding, friction and
+(exact types), limits :class:`TorqueLimit`, :class:`JointPositionLimit` and
+:class:`ForbiddenBox` (exact types; the box's row per frame is its separating face's),
+manifold ``"joint"`` or ``"task"`` (Sec. 3.7's, with or without ISM, adaptation and
+null-space sliding), either super-twisting law, with or without sliding, friction and
 delay prediction. Anything else raises :class:`ConfigError` on ``kernel``. Tasks,
 impedances, weights and limits are packed when the controller is built (and again when
 ``config`` or ``limits`` is replaced); references and forces are read every tick.
@@ -166,7 +169,7 @@ class NativeKernel:
         ip += [int(self._tman), int(cfg.null_space_sliding), int(cfg.ism), int(cfg.adaptation)]
         dp.append(cfg.pinv_rcond)
         if self._tman:
-            for li, group in enumerate(ctrl.levels):
+            for group in ctrl.levels:
                 for t in group:
                     dp += np.asarray(t.impedance.M_inv, dtype=float).ravel().tolist()
                     out_len += t.dim
