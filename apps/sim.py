@@ -58,7 +58,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--variants", default=None, help="comma-separated subset of the scenario's variants")
     parser.add_argument("--no-mcap", action="store_true", help="do not write sim.mcap")
     parser.add_argument("--kernel", default="numpy",
-                        help="MPSMC kernel: numpy (default) or native (the compiled tick; not with the forbidden box)")
+                        help="MPSMC kernel: numpy (default) or native (the compiled tick)")
     parser.add_argument("--hierarchy", default="cascade",
                         help="QP hierarchy: cascade (default, chapter 2's multipliers) or daqp (one DAQP call)")
 

@@ -351,8 +351,8 @@ def build_controller(scenario: Scenario, variant: Variant, *, kernel: str = "num
     """The controller of a variant, on the ESTIMATED model (tasks T0, T1, T2 of Table 3.2).
 
     ``kernel`` and ``hierarchy`` are :class:`MPSMCConfig`'s (the compiled tick, the QP
-    hierarchy in one DAQP call); a variant the native kernel does not implement (the
-    forbidden box of Sec. 3.7.3) is a :class:`ConfigError` on ``kernel`` here.
+    hierarchy in one DAQP call); a bad value, or a controller the native kernel does not
+    implement, is a :class:`ConfigError` on that key here.
     """
     base = MPSMCConfig(dt=TS, k1=15.0, k2=50.0, unit_eps=1e-3, fallback_damping=50.0)
     cfg = replace(base.with_variant(variant.preset), **variant.config, kernel=kernel, hierarchy=hierarchy)
